@@ -1,0 +1,38 @@
+# Set-up and the two everyday commands. Idempotent: the venv is rebuilt only when pyproject.toml
+# changes. TORCH_SPEC is overridable (e.g. TORCH_SPEC="torch==2.13.0+cu126" on a GPU box).
+PY ?= python3
+VENV ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test lint format bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@bash .ci/system-deps
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	@$(BIN)/python -m pip install -q --upgrade pip
+	@$(BIN)/python -m pip install -q "$(TORCH_SPEC)"
+	@$(BIN)/python -m pip install -q -e ".[dev,train]"
+	@touch $(STAMP)
+
+demo: setup
+	@bash demo.sh
+
+test: setup
+	@$(BIN)/ruff format --check .
+	@$(BIN)/ruff check .
+	@$(BIN)/python -m pytest -n 2 -q
+
+lint: setup
+	@$(BIN)/ruff format --check .
+	@$(BIN)/ruff check .
+
+format: setup
+	@$(BIN)/ruff format .
+	@$(BIN)/ruff check --fix .
+
+clean:
+	rm -rf $(VENV) build *.egg-info demo_out
