@@ -1,0 +1,329 @@
+"""GNSS time for the LiDAR: NMEA RMC sentences from a serial port, turned into set-UTC commands.
+
+The Livox GPS sync takes a PPS pulse on the sensor's sync cable plus, once a second, the UTC time of
+that pulse as a set-UTC command (cmd set 1, id 0x0A) built from the receiver's `$GPRMC`/`$GNRMC`
+sentence; after it the packets carry timestamp type 3. As in the Livox SDK, the sentence must carry
+a valid `*hh` checksum, the date and time come from fields 9 (ddmmyy) and 1 (hhmmss), and the
+fractional seconds are dropped (the PPS edge gives the sub-second timing). Other sentences ($GPGGA,
+$GPGSA, ...) are ignored, so a receiver that mixes them in works.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from rig.control import LidarControl, SetUtcRequest, UtcTime
+from rig.errors import ControlError, SyncError
+
+__all__ = [
+    "GnssTimeSync",
+    "RmcFix",
+    "SetUtcRequest",
+    "UtcTime",
+    "format_rmc",
+    "nmea_checksum",
+    "open_serial",
+    "parse_rmc",
+    "rmc_set_utc_request",
+    "split_sentence",
+]
+
+RMC_TALKERS = ("GP", "GN")  # the ones the Livox SDK accepts: GPS only and multi-constellation
+MAX_LINE = 1024  # NMEA allows 82 characters; longer lines are garbage
+
+
+def nmea_checksum(body: str) -> int:
+    """XOR of the characters between '$' and '*'."""
+    c = 0
+    for ch in body.encode("ascii", "replace"):
+        c ^= ch
+    return c
+
+
+def split_sentence(line: str) -> list[str]:
+    """Check an NMEA sentence ('$...*hh', surrounding whitespace allowed) and return its fields,
+    the address ('GPRMC') first. SyncError if the frame or the checksum is wrong."""
+    s = line.strip()
+    if not s.startswith("$"):
+        raise SyncError(f"NMEA sentence must start with '$', got {s[:20]!r}")
+    star = s.rfind("*")
+    if star < 0 or len(s) != star + 3:
+        raise SyncError(f"NMEA sentence must end in '*hh' (checksum), got {s[-8:]!r}")
+    body, given = s[1:star], s[star + 1 :]
+    try:
+        want = int(given, 16)
+    except ValueError:
+        raise SyncError(f"NMEA checksum must be two hex digits, got {given!r}") from None
+    got = nmea_checksum(body)
+    if got != want:
+        raise SyncError(f"NMEA checksum mismatch: sentence says {want:02X}, computed {got:02X}")
+    return body.split(",")
+
+
+@dataclass(frozen=True)
+class RmcFix:
+    """One RMC sentence. valid: status A (active); V (void) means the receiver has no fix and its
+    time must not be used. lat_deg/lon_deg: WGS84 degrees, north/east positive (None when empty)."""
+
+    talker: str
+    utc: UtcTime
+    valid: bool
+    lat_deg: float | None
+    lon_deg: float | None
+    speed_knots: float | None
+    course_deg: float | None
+    fraction_s: float  # the fractional seconds of field 1, dropped from `utc`
+
+
+def _angle(value: str, hemi: str, deg_digits: int, name: str) -> float | None:
+    if not value:
+        return None
+    try:
+        deg = int(value[:deg_digits])
+        minutes = float(value[deg_digits:])
+    except ValueError:
+        raise SyncError(f"RMC {name} must be {'d' * deg_digits}mm.mmmm, got {value!r}") from None
+    if hemi not in ("NS" if name == "latitude" else "EW"):
+        raise SyncError(f"RMC {name} hemisphere must be {'N/S' if name == 'latitude' else 'E/W'}")
+    out = deg + minutes / 60.0
+    return -out if hemi in ("S", "W") else out
+
+
+def _float(value: str, name: str) -> float | None:
+    if not value:
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        raise SyncError(f"RMC {name} must be a number, got {value!r}") from None
+
+
+def parse_rmc(line: str) -> RmcFix:
+    """Parse a `$GPRMC`/`$GNRMC` sentence; SyncError if it is another sentence or malformed."""
+    fields = split_sentence(line)
+    address = fields[0]
+    if len(address) != 5 or address[2:] != "RMC" or address[:2] not in RMC_TALKERS:
+        raise SyncError(f"expected a $GPRMC or $GNRMC sentence, got ${address}")
+    if len(fields) < 10:
+        raise SyncError(f"RMC sentence needs at least 10 fields, got {len(fields)}")
+    hms, status, date = fields[1], fields[2], fields[9]
+    if len(hms) < 6 or not hms[:6].isdigit():
+        raise SyncError(f"RMC time must be hhmmss[.ss], got {hms!r}")
+    if len(date) != 6 or not date.isdigit():
+        raise SyncError(f"RMC date must be ddmmyy, got {date!r}")
+    if status not in ("A", "V"):
+        raise SyncError(f"RMC status must be A (active) or V (void), got {status!r}")
+    frac = 0.0
+    if len(hms) > 6:
+        if hms[6] != "." or not hms[7:].isdigit():
+            raise SyncError(f"RMC time must be hhmmss[.ss], got {hms!r}")
+        frac = float("0" + hms[6:]) if len(hms) > 7 else 0.0
+    utc = UtcTime(
+        2000 + int(date[4:6]), int(date[2:4]), int(date[0:2]),
+        int(hms[0:2]), int(hms[2:4]), int(hms[4:6]),
+    )  # fmt: skip
+    return RmcFix(
+        talker=address[:2],
+        utc=utc,
+        valid=status == "A",
+        lat_deg=_angle(fields[3], fields[4], 2, "latitude"),
+        lon_deg=_angle(fields[5], fields[6], 3, "longitude"),
+        speed_knots=_float(fields[7], "speed"),
+        course_deg=_float(fields[8], "course"),
+        fraction_s=frac,
+    )
+
+
+def rmc_set_utc_request(line: str) -> SetUtcRequest:
+    """The set-UTC request for an RMC sentence; SyncError if malformed or void (no fix)."""
+    fix = parse_rmc(line)
+    if not fix.valid:
+        raise SyncError("RMC status V (void): the receiver has no fix, its time is not usable")
+    return fix.utc.to_request()
+
+
+def format_rmc(
+    utc_ns: int,
+    lat_deg: float,
+    lon_deg: float,
+    speed_knots: float = 0.0,
+    course_deg: float = 0.0,
+    *,
+    talker: str = "GP",
+    valid: bool = True,
+) -> str:
+    """A `$GPRMC` sentence (no line ending; NMEA lines end in CRLF) with its checksum.
+
+    utc_ns: ns since the Unix epoch, written to 1/100 s. lat_deg/lon_deg: degrees, north/east
+    positive, written to 1e-5 minutes."""
+    cs_total = int(utc_ns) // 10_000_000  # centiseconds
+    t = time.gmtime(cs_total // 100)
+    hms = f"{t.tm_hour:02d}{t.tm_min:02d}{t.tm_sec:02d}.{cs_total % 100:02d}"
+    date = f"{t.tm_mday:02d}{t.tm_mon:02d}{t.tm_year % 100:02d}"
+    body = ",".join(
+        [
+            f"{talker}RMC",
+            hms,
+            "A" if valid else "V",
+            *_format_angle(lat_deg, 2, "NS"),
+            *_format_angle(lon_deg, 3, "EW"),
+            f"{speed_knots:.2f}",
+            f"{course_deg % 360.0:.2f}",
+            date,
+            "",  # magnetic variation
+            "",
+            "A" if valid else "N",  # mode (NMEA 2.3): autonomous / not valid
+        ]
+    )
+    return f"${body}*{nmea_checksum(body):02X}"
+
+
+def _format_angle(deg: float, deg_digits: int, hemis: str) -> tuple[str, str]:
+    hemi = hemis[0] if deg >= 0 else hemis[1]
+    total_min = round(abs(deg) * 60.0, 5)
+    d, m = divmod(total_min, 60.0)
+    return f"{int(d):0{deg_digits}d}{m:08.5f}", hemi
+
+
+def open_serial(url: str = "/dev/ttyUSB0", baud: int = 9600, *, timeout_s: float = 0.2):
+    """A pyserial port at `baud` 8N1 (the Livox sample's settings); `url` may be any pyserial URL,
+    e.g. 'loop://' in tests. SyncError if it cannot be opened."""
+    import serial
+
+    try:
+        return serial.serial_for_url(
+            url,
+            baudrate=baud,
+            bytesize=serial.EIGHTBITS,
+            parity=serial.PARITY_NONE,
+            stopbits=serial.STOPBITS_ONE,
+            timeout=timeout_s,
+        )
+    except (serial.SerialException, ValueError) as err:
+        raise SyncError(f"cannot open the GNSS serial port {url!r}: {err}") from err
+
+
+class GnssTimeSync:
+    """Read NMEA lines from a serial port and send one set-UTC per valid RMC sentence.
+
+    on_time: called with each valid RMC's `UtcTime`; by default `control.set_utc`. Counts lines,
+    RMC sentences, void fixes, bad lines (checksum, malformed, garbage) and other sentences, and
+    keeps going on all of them; a set-UTC the LiDAR does not acknowledge counts in `sync_failures`.
+    Use `feed_line` directly, or `start()` a reading thread (`stop()`, or a context manager).
+    """
+
+    def __init__(
+        self,
+        port,
+        *,
+        control: LidarControl | None = None,
+        on_time: Callable[[UtcTime], None] | None = None,
+    ) -> None:
+        if on_time is None and control is None:
+            raise SyncError("GnssTimeSync needs a LidarControl or an on_time callback")
+        self._port = port
+        self._on_time = on_time if on_time is not None else control.set_utc
+        self.lines = 0
+        self.rmc = 0
+        self.void = 0
+        self.bad = 0
+        self.other = 0
+        self.synced = 0
+        self.sync_failures = 0
+        self.last_utc: UtcTime | None = None
+        self.last_error: str | None = None
+        self._partial = b""
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @staticmethod
+    def open(
+        url: str = "/dev/ttyUSB0",
+        baud: int = 9600,
+        *,
+        control: LidarControl | None = None,
+        on_time: Callable[[UtcTime], None] | None = None,
+    ) -> GnssTimeSync:
+        return GnssTimeSync(open_serial(url, baud), control=control, on_time=on_time)
+
+    def __enter__(self) -> GnssTimeSync:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def feed_line(self, raw: bytes | str) -> UtcTime | None:
+        """Handle one line; returns the time sent when it was a valid RMC sentence."""
+        self.lines += 1
+        text = raw.decode("ascii", "replace") if isinstance(raw, bytes) else raw
+        start = text.rfind("$")  # garbage before the sentence (line noise at start-up)
+        if start < 0:
+            if text.strip():
+                self.bad += 1
+            return None
+        text = text[start:].strip()
+        address = text[1:6]
+        if address[2:5] != "RMC" or address[:2] not in RMC_TALKERS:
+            self.other += 1
+            return None
+        try:
+            fix = parse_rmc(text)
+        except SyncError as err:
+            self.bad += 1
+            self.last_error = str(err)
+            return None
+        self.rmc += 1
+        if not fix.valid:
+            self.void += 1
+            return None
+        try:
+            self._on_time(fix.utc)
+        except ControlError as err:
+            self.sync_failures += 1
+            self.last_error = str(err)
+            return None
+        self.synced += 1
+        self.last_utc = fix.utc
+        return fix.utc
+
+    def poll(self) -> UtcTime | None:
+        """Read and handle one line (waits up to the port's timeout)."""
+        chunk = self._port.readline(MAX_LINE)
+        if not chunk:
+            return None
+        # readline returns a partial line when the timeout strikes mid-sentence: keep it.
+        self._partial += chunk
+        if not self._partial.endswith(b"\n") and len(self._partial) < MAX_LINE:
+            return None
+        line, self._partial = self._partial, b""
+        return self.feed_line(line)
+
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._loop, name="gnss-sync", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the reading thread and close the port."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        with contextlib.suppress(OSError):
+            self._port.close()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.poll()
+            except OSError as err:  # a vanished serial port must not kill the recording
+                self.last_error = f"reading the GNSS port failed: {err}"
+                self.bad += 1
+                self._stop.wait(0.5)
