@@ -606,11 +606,16 @@ def _decode_points(
         valid = (depth_mm != 0).reshape(-1)
         xyz[~valid] = 0.0
     else:
-        ints = _strided(rows, info, "x", (3,))
-        nz = ints[..., 0] | ints[..., 1]
-        nz |= ints[..., 2]
-        valid = (nz != 0).reshape(-1)
-        xyz = ints.astype(np.float32).reshape(-1, 3)
+        # The 18-byte header leaves the int32 coordinates unaligned, which sends numpy's casts
+        # down slow buffered loops: copy each x, y, z triple (12 bytes) into an aligned array first.
+        x = _strided(rows, info, "x")
+        offset = x.ctypes.data - rows.ctypes.data
+        triples = np.ndarray(x.shape, np.dtype((np.void, 12)), rows, offset, x.strides)
+        ints = triples.copy().view("<i4").reshape(-1, 3)
+        nz = ints[:, 0] | ints[:, 1]
+        nz |= ints[:, 2]
+        valid = nz != 0
+        xyz = ints.astype(np.float32)
         xyz *= np.float32(1e-3)
     refl = _strided(rows, info, "reflectivity").reshape(-1)
     tag = _strided(rows, info, "tag").reshape(-1) if info.has_tag else np.zeros(n * s * r, np.uint8)
