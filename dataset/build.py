@@ -1,0 +1,830 @@
+"""Build a dataset (docs/dataset-format.md) from rig captures or from KITTI raw data.
+
+    build_dataset(out, captures=[...] | kitti=ROOT, config) -> BuildSummary
+
+Steps: plan the samples (every camera frame of a drive is a train sample, with its neighbours
+t-1 and t+1; the frames of an accepted TLS station are test samples with ground truth) -> skip
+those already in the manifest with all their files -> run one task per sample on an executor
+(a process pool, or Ray) -> append each finished sample's manifest line -> sort the manifest,
+write the split files and the dataset card.
+
+Safety and resumability: a task writes its files under temporary names and renames them; only
+the parent process appends manifest lines, after the task returned with every file in place.
+A build killed at any point (Ctrl-C, SIGKILL) leaves no line for a partial sample, and a rerun
+redoes exactly the samples without a line. A task that fails on bad input reports its error,
+is counted, and the build goes on.
+
+The task functions (`run_task`) are module-level and take plain picklable records, so the same
+function runs in-process, in a spawned process pool, or on a Ray cluster.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import functools
+import math
+import multiprocessing
+import os
+import time
+import zlib
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Protocol
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from dataset import kitti as kt
+from dataset import render as rd
+from dataset import store
+from dataset.errors import DatasetError
+from rig.camera import Intrinsics
+from rig.errors import LeadError
+
+CALIBRATION_FILE = "calibration.yaml"
+
+
+class BuildError(DatasetError):
+    """A build that cannot start: bad sources, a bad configuration, an executor that fails."""
+
+
+# --- configuration -----------------------------------------------------------------------------
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PartialDepthConfig(_Strict):
+    """The model's input depth: the MEMS points of a window around each frame."""
+
+    window_ms: float = Field(100.0, gt=0)  # the Tele-15 covers ~99 % of its FoV in 0.1 s
+    max_offset_ms: float = Field(50.0, ge=0)  # no point this close to the frame: flagged
+    z_min_m: float = Field(0.5, gt=0)
+    z_max_m: float = Field(rd.MAX_RANGE_M, gt=0)
+    visibility_kernel: int = Field(5, ge=1)  # odd; 1 disables the occlusion removal
+    visibility_threshold: float = Field(0.1, ge=0)
+
+    @model_validator(mode="after")
+    def _odd(self) -> PartialDepthConfig:
+        if self.visibility_kernel % 2 == 0:
+            raise ValueError(f"visibility_kernel must be odd, got {self.visibility_kernel}")
+        return self
+
+
+class GroundTruthConfig(_Strict):
+    """Ground truth at the stations (see `dataset.render.render_ground_truth`)."""
+
+    tls_angular_step_deg: float | None = Field(None, gt=0)  # None: estimated from the scan
+    splat_scale: float = Field(1.0, gt=0)
+    max_splat_px: int = Field(8, ge=0)
+    occlusion_threshold: float = Field(0.05, ge=0)
+    oblique_plane_m: float = Field(1.0, gt=0)
+    fit_windows: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+    fit_min_points: int = Field(5, ge=3)
+    fit_max_residual: float = Field(0.003, gt=0)
+    fit_noise_m: float = Field(0.01, ge=0)
+    fit_min_spread_px: float = Field(0.25, ge=0)
+    fit_max_offset: float = Field(1.0, gt=0)
+    fit_min_fill: float = Field(0.0, ge=0)  # 0.6 trades coverage for fewer gap leaks
+    z_min_m: float = Field(0.5, gt=0)
+    z_max_m: float = Field(rd.MAX_RANGE_M, gt=0)
+    seen_through: bool = True  # drop depths the scanner cannot vouch for (its shadows)
+    seen_through_step: float = Field(1.1, gt=1)
+    dynamic_rel_tolerance: float = Field(0.05, ge=0)  # MEMS vs TLS disagreement
+    dynamic_abs_tolerance_m: float = Field(0.3, ge=0)
+    dynamic_dilate_px: int = Field(6, ge=0)
+
+
+class SplitConfig(_Strict):
+    """How the drive frames split into train and val (station frames are test)."""
+
+    val_fraction: float = Field(0.0, ge=0, le=1)
+    val_block_frames: int = Field(50, ge=1)  # consecutive frames go to the same split
+    seed: int = 0
+    station_frames_in_train: bool = False  # keep test frames out of training by default
+
+
+class KittiConfig(_Strict):
+    """`--kitti ROOT`: resampling of the ground truth into a MEMS-like partial depth."""
+
+    modes: tuple[Literal["center", "sparse", "random", "bottom"], ...] = ("center",)
+    crop_fov_deg: tuple[float, float] = kt.TELE15_FOV_DEG
+    crop_size_px: tuple[int, int] | None = None  # (width, height); None: from crop_fov_deg
+    sparse_stride: int = Field(4, ge=1)
+    random_shift: float = Field(0.5, ge=0, le=1)
+    seed: int = 0
+    split_files: dict[Literal["train", "val", "test"], str] = Field(default_factory=dict)
+
+
+class CardConfig(_Strict):
+    pictures: int = Field(4, ge=0)  # samples shown (image / partial / ground truth)
+    histogram_samples: int = Field(200, ge=1)  # depth maps read per split for the histograms
+
+
+class BuildConfig(_Strict):
+    """Everything `lead-build-dataset` can be told (YAML with --config; --dump-config prints it)."""
+
+    workers: int = Field(1, ge=1)
+    undistort: bool = True  # store pinhole images (what model/ warps) and render depth for them
+    executor: Literal["local", "ray"] = "local"
+    ray_address: str | None = None  # None: a local Ray instance with `workers` CPUs
+    in_flight_per_worker: int = Field(4, ge=1)
+    fsync: bool = True
+    partial: PartialDepthConfig = PartialDepthConfig()
+    ground_truth: GroundTruthConfig = GroundTruthConfig()
+    splits: SplitConfig = SplitConfig()
+    kitti: KittiConfig = KittiConfig()
+    card: CardConfig = CardConfig()
+
+
+# --- calibration of a capture ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StationCalibration:
+    """A station as calibrated: `T_lidar_tls` (4, 4) maps its scan into the LiDAR frame."""
+
+    name: str
+    T_lidar_tls: np.ndarray
+    accepted: bool
+    verdict: str = ""
+
+
+@dataclass(frozen=True)
+class CaptureCalibration:
+    """What a build takes from `lead-calibrate`: the camera, `T_cam_lidar` (4, 4) and the
+    stations."""
+
+    intrinsics: Intrinsics
+    T_cam_lidar: np.ndarray
+    stations: dict[str, StationCalibration]
+
+
+def load_calibration(capture_root: Path) -> CaptureCalibration | None:
+    """CAPTURE/calibration.yaml (lead-calibrate's output) as a CaptureCalibration, or None when
+    the capture has none. The file's schema belongs to `dataset.calibrate`, which provides the
+    reader `capture_calibration(path) -> CaptureCalibration`."""
+    path = Path(capture_root) / CALIBRATION_FILE
+    if not path.is_file():
+        return None
+    try:
+        from dataset import calibrate
+    except ImportError as err:
+        raise BuildError(f"{path}: dataset.calibrate is not available to read it ({err})") from None
+    reader = getattr(calibrate, "capture_calibration", None)
+    if reader is None:
+        raise BuildError(
+            f"{path}: dataset.calibrate has no capture_calibration(path) to read it with"
+        )
+    return reader(path)
+
+
+# --- tasks -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """A camera frame to store: its source file (and Bayer pattern), and where it goes in DS."""
+
+    path: str
+    stored: str  # relative to DS
+    bayer: str | None = None
+
+
+@dataclass(frozen=True)
+class StationRef:
+    name: str
+    scan: str
+    T_lidar_tls: np.ndarray
+    verdict: str = ""
+
+
+@dataclass(frozen=True)
+class LeadTask:
+    """One sample of a rig capture. points_lidar: (N, 3) float32 metres, LiDAR frame (the MEMS
+    window of the frame)."""
+
+    sample_id: str
+    split: str
+    capture: str
+    frame: FrameRef
+    prev: FrameRef | None
+    next: FrameRef | None
+    frame_name: str
+    timestamp_ns: int
+    intrinsics: Intrinsics  # of the stored images and depth maps
+    raw_intrinsics: Intrinsics  # of the camera's frames (equal unless they are undistorted)
+    T_cam_lidar: np.ndarray
+    points_lidar: np.ndarray
+    lidar_ok: bool
+    lidar_covered: bool
+    station: StationRef | None = None
+
+
+@dataclass(frozen=True)
+class KittiTask:
+    """One KITTI sample: a frame and a resampling mode."""
+
+    sample_id: str
+    split: str
+    mode: str
+    frame: kt.KittiFrame
+    image: str  # stored paths, relative to DS
+    prev: str | None
+    next: str | None
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    sample_id: str
+    record: store.SampleRecord | None
+    error: str | None
+    seconds: float
+
+
+def run_task(task: LeadTask | KittiTask, ds: str, cfg: BuildConfig) -> TaskResult:
+    """Build one sample (any executor calls this). Bad input becomes `error`, never a raise."""
+    t0 = time.perf_counter()
+    try:
+        record = _BUILDERS[type(task)](task, Path(ds), cfg)
+        return TaskResult(task.sample_id, record, None, time.perf_counter() - t0)
+    except (LeadError, OSError, ValueError) as err:
+        msg = f"{type(err).__name__}: {err}"
+        return TaskResult(task.sample_id, None, msg, time.perf_counter() - t0)
+
+
+def _store_frame(ref: FrameRef | None, ds: Path, task: LeadTask, fsync: bool) -> str | None:
+    """Store a camera frame as 8-bit RGB PNG, undistorted into `task.intrinsics` when those
+    differ from the camera's (once: an existing file is complete)."""
+    if ref is None:
+        return None
+    dest = ds / ref.stored
+    if not dest.is_file():
+        from rig.camera import read_image, undistort_image
+
+        img = read_image(Path(ref.path), ref.bayer)
+        if task.raw_intrinsics != task.intrinsics:
+            img = undistort_image(img, task.raw_intrinsics, task.intrinsics)
+        store.atomic_write(dest, store.encode_png(img), fsync=fsync)
+    return ref.stored
+
+
+def _neighbour(store_it: Callable[[], str | None]) -> str | None:
+    """A neighbouring frame that cannot be read is left out (the sample keeps its own frame)."""
+    try:
+        return store_it()
+    except (LeadError, OSError):
+        return None
+
+
+def _build_lead(task: LeadTask, ds: Path, cfg: BuildConfig) -> store.SampleRecord:
+    p = cfg.partial
+    if len(task.points_lidar) == 0:
+        raise BuildError(
+            f"{task.capture} {task.frame_name}: no LiDAR point in the {p.window_ms:g} ms window "
+            "around the frame (recording gap, or the frame lies outside the recording)"
+        )
+    image = _store_frame(task.frame, ds, task, cfg.fsync)
+    prev = _neighbour(lambda: _store_frame(task.prev, ds, task, cfg.fsync))
+    nxt = _neighbour(lambda: _store_frame(task.next, ds, task, cfg.fsync))
+    partial = rd.render_partial_depth(
+        task.intrinsics, task.points_lidar, task.T_cam_lidar, z_min=p.z_min_m, z_max=p.z_max_m,
+        visibility_kernel=p.visibility_kernel, visibility_threshold=p.visibility_threshold,
+    )  # fmt: skip
+    quality: dict = {
+        "neighbours_dropped": (task.prev is not None and prev is None)
+        + (task.next is not None and nxt is None),
+        "lidar_points": len(task.points_lidar),
+        "lidar_ok": bool(task.lidar_ok),
+        "lidar_covered": bool(task.lidar_covered),
+        "partial_pixels": int((partial > 0).sum()),
+    }
+    partial_rel = f"partial/{task.sample_id}.tif"
+    gt_rel = None
+    if task.station is not None:
+        gt, flags = _station_ground_truth(task, partial, cfg.ground_truth)
+        quality.update(flags)
+        gt_rel = f"gt/{task.sample_id}.tif"
+        store.write_depth(ds / gt_rel, gt, fsync=cfg.fsync)
+    store.write_depth(ds / partial_rel, partial, fsync=cfg.fsync)
+    return store.SampleRecord(
+        id=task.sample_id,
+        split=task.split,
+        image=image,
+        partial_depth=partial_rel,
+        gt=gt_rel,
+        prev_image=prev,
+        next_image=nxt,
+        intrinsics=store.IntrinsicsRecord.of(task.intrinsics),
+        source=store.SourceRecord(
+            kind="lead",
+            capture=task.capture,
+            frame=task.frame_name,
+            station=None if task.station is None else task.station.name,
+            timestamp_ns=int(task.timestamp_ns),
+        ),
+        quality=quality,
+    )
+
+
+@dataclass(frozen=True)
+class _Scan:
+    points: np.ndarray  # (N, 3) float64, scanner frame
+    spacing: np.ndarray  # (N,) float32 metres
+    view: rd.ScanView
+    step_rad: float
+
+
+@functools.lru_cache(maxsize=2)
+def _load_scan(path: str, mtime_ns: int, step_deg: float | None) -> _Scan:
+    """A TLS scan with its point spacing and range image, cached per worker (one station's
+    frames reuse it)."""
+    from dataset.tls import read_tls
+
+    pts = read_tls(path).points
+    step = math.radians(step_deg) if step_deg else rd.estimate_angular_step(pts)
+    return _Scan(pts, rd.tls_point_spacing(pts, step), rd.ScanView.of(pts, step), step)
+
+
+@functools.lru_cache(maxsize=2)
+def _scan_in_camera(path: str, mtime_ns: int, step_deg: float | None, T_bytes: bytes) -> np.ndarray:
+    """The scan's points (N, 3) float32 in the camera frame; the frames of a station share it."""
+    scan = _load_scan(path, mtime_ns, step_deg)
+    T = np.frombuffer(T_bytes, dtype=np.float64).reshape(4, 4)
+    p, R = scan.points, T[:3, :3]
+    # Column by column rather than a (N, 3) @ (3, 3) product: BLAS threads only add overhead
+    # to such a thin product (and fight over the cores the worker pool already uses).
+    out = np.empty(p.shape, dtype=np.float32)
+    for k in range(3):
+        out[:, k] = p[:, 0] * R[k, 0] + p[:, 1] * R[k, 1] + p[:, 2] * R[k, 2] + T[k, 3]
+    return out
+
+
+def _station_ground_truth(task: LeadTask, partial: np.ndarray, g: GroundTruthConfig):
+    """Ground truth of a station frame: TLS render -> the scanner's shadows -> moving objects."""
+    st = task.station
+    mtime = os.stat(st.scan).st_mtime_ns
+    scan = _load_scan(st.scan, mtime, g.tls_angular_step_deg)
+    T_cam_tls = np.ascontiguousarray(task.T_cam_lidar @ st.T_lidar_tls, dtype=np.float64)
+    pts = _scan_in_camera(st.scan, mtime, g.tls_angular_step_deg, T_cam_tls.tobytes())
+    res = rd.render_ground_truth(
+        task.intrinsics, pts, scan.spacing, splat_scale=g.splat_scale,
+        max_splat_px=g.max_splat_px, occlusion_threshold=g.occlusion_threshold,
+        oblique_plane_m=g.oblique_plane_m, fit_windows=tuple(g.fit_windows),
+        fit_min_points=g.fit_min_points, fit_max_residual=g.fit_max_residual,
+        fit_noise_m=g.fit_noise_m, fit_min_spread_px=g.fit_min_spread_px,
+        fit_max_offset=g.fit_max_offset, fit_min_fill=g.fit_min_fill, z_min=g.z_min_m,
+        z_max=g.z_max_m,
+    )  # fmt: skip
+    gt = res.depth
+    rendered = int((gt > 0).sum())
+    unseen = 0
+    if g.seen_through:
+        from rig.geometry import invert
+
+        ok = rd.seen_through(task.intrinsics, gt, scan.view, invert(T_cam_tls),
+                             step_factor=g.seen_through_step)  # fmt: skip
+        unseen = int(((gt > 0) & ~ok).sum())
+        gt = np.where(ok, gt, np.float32(0.0))
+    moving = rd.dynamic_mask(
+        partial, gt, rel_tolerance=g.dynamic_rel_tolerance,
+        abs_tolerance_m=g.dynamic_abs_tolerance_m, dilate_px=g.dynamic_dilate_px,
+    )  # fmt: skip
+    dynamic = int((moving & (gt > 0)).sum())
+    gt = rd.invalidate(gt, moving)
+    flags = {
+        "station": st.name,
+        "station_verdict": st.verdict,
+        "tls_points_in_view": res.n_points,
+        "gt_rendered_pixels": rendered,
+        "gt_unseen_pixels": unseen,
+        "gt_dynamic_pixels": dynamic,
+        "gt_pixels": int((gt > 0).sum()),
+        "gt_coverage": round(float((gt > 0).mean()), 6),
+    }
+    return gt, flags
+
+
+@functools.lru_cache(maxsize=8)
+def _kitti_calibration(date_dir: str) -> kt.KittiCalibration:
+    return kt.KittiCalibration.from_folder(date_dir)
+
+
+def _copy_image(src: Path | None, ds: Path, rel: str | None, fsync: bool) -> str | None:
+    """Copy an image file as is, once it decodes (an existing copy is complete)."""
+    if src is None or rel is None:
+        return None
+    if not (ds / rel).is_file():
+        store.read_image(src)
+        store.atomic_write(ds / rel, Path(src).read_bytes(), fsync=fsync)
+    return rel
+
+
+def _build_kitti(task: KittiTask, ds: Path, cfg: BuildConfig) -> store.SampleRecord:
+    k = cfg.kitti
+    f = task.frame
+    calib = _kitti_calibration(str(f.date_dir))
+    img = store.read_image(f.image)  # also checks that the image is readable
+    height, width = img.shape[:2]
+    if f.groundtruth is not None:
+        gt, gt_kind = store.read_kitti_png(f.groundtruth), "improved"
+        if gt.shape != (height, width):
+            raise kt.KittiError(
+                f"{f.groundtruth}: {gt.shape[::-1]} pixels, the image {width}x{height}"
+            )
+    elif f.velodyne is not None:
+        velo = kt.read_velodyne(f.velodyne)
+        gt, gt_kind = kt.project_velodyne(velo, calib.projection(f.cam), width, height), "velodyne"
+    else:
+        raise kt.KittiError(
+            f"{f.drive} {f.frame}: neither improved ground truth nor a Velodyne scan"
+        )
+    K = calib.K(f.cam)
+    size = (
+        tuple(k.crop_size_px) if k.crop_size_px else kt.crop_size(K, width, height, k.crop_fov_deg)
+    )
+    size = (min(size[0], width), min(size[1], height))
+    window = kt.crop_window(
+        task.mode, width, height, size, rng=kt.sample_rng(k.seed, task.sample_id),
+        random_shift=k.random_shift,
+    )  # fmt: skip
+    partial = kt.resample(gt, task.mode, window, stride=k.sparse_stride)
+    image = _copy_image(f.image, ds, task.image, cfg.fsync)
+    prev = _neighbour(lambda: _copy_image(f.prev_image, ds, task.prev, cfg.fsync))
+    nxt = _neighbour(lambda: _copy_image(f.next_image, ds, task.next, cfg.fsync))
+    partial_rel, gt_rel = f"partial/{task.sample_id}.tif", f"gt/{task.sample_id}.tif"
+    store.write_depth(ds / gt_rel, gt, fsync=cfg.fsync)
+    store.write_depth(ds / partial_rel, partial, fsync=cfg.fsync)
+    intr = Intrinsics(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    return store.SampleRecord(
+        id=task.sample_id,
+        split=task.split,
+        image=image,
+        partial_depth=partial_rel,
+        gt=gt_rel,
+        prev_image=prev,
+        next_image=nxt,
+        intrinsics=store.IntrinsicsRecord.of(intr),
+        source=store.SourceRecord(kind="kitti", capture=f.drive, frame=f.frame),
+        resampling=task.mode,
+        quality={
+            "neighbours_dropped": (task.prev is not None and prev is None)
+            + (task.next is not None and nxt is None),
+            "gt_kind": gt_kind,
+            "window": ",".join(str(v) for v in window),
+            "gt_pixels": int((gt > 0).sum()),
+            "partial_pixels": int((partial > 0).sum()),
+        },
+    )
+
+
+_BUILDERS: dict[type, Callable] = {LeadTask: _build_lead, KittiTask: _build_kitti}
+
+
+# --- planning ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The samples of the sources: their `ids`, and the tasks, produced lazily by `tasks`
+    (captures stream their LiDAR recording once, in frame order). `notes`: what the planner
+    left out and why."""
+
+    ids: tuple[str, ...]
+    tasks: Callable[[], Iterator[LeadTask | KittiTask]]
+    notes: tuple[str, ...] = ()
+
+    @property
+    def total(self) -> int:
+        return len(self.ids)
+
+
+def _val_split(key: str, block: int, cfg: SplitConfig) -> str:
+    if cfg.val_fraction <= 0:
+        return "train"
+    h = zlib.crc32(f"{cfg.seed}:{key}:{block}".encode()) / 2**32
+    return "val" if h < cfg.val_fraction else "train"
+
+
+def plan_kitti(root: str | Path, cfg: BuildConfig) -> Plan:
+    """One sample per (split-file frame, mode); every left frame as train without split files."""
+    root = Path(root)
+    pairs = kt.frames_by_split(root, {s: Path(p) for s, p in cfg.kitti.split_files.items()})
+    tasks: list[KittiTask] = []
+    seen: set[str] = set()
+
+    def stored(path: Path | None, f: kt.KittiFrame) -> str | None:
+        if path is None:
+            return None
+        return f"images/kitti/{f.drive}/image_{f.cam}/{path.name}"
+
+    for split, f in pairs:
+        for mode in cfg.kitti.modes:
+            sid = store.check_sample_id(f"{f.drive}_{f.frame}_{f.cam}_{mode}")
+            if sid in seen:
+                continue  # a frame listed twice (in two split files) is built once
+            seen.add(sid)
+            tasks.append(KittiTask(sid, split, mode, f, stored(f.image, f), stored(f.prev_image, f),
+                                   stored(f.next_image, f)))  # fmt: skip
+    return Plan(tuple(t.sample_id for t in tasks), lambda: iter(tasks))
+
+
+def plan_capture(
+    capture_dir: str | Path,
+    cfg: BuildConfig,
+    calibration: CaptureCalibration | None = None,
+    *,
+    skip: Callable[[str], bool] = lambda _id: False,
+) -> Plan:
+    """The samples of one rig capture. `calibration` (default: CAPTURE/calibration.yaml, through
+    `load_calibration`) supplies the calibrated camera, T_cam_lidar and the accepted stations;
+    without one the rig.yaml values are used and there are no test samples. `skip(id)`: samples
+    already built (their LiDAR window is not shipped to a worker)."""
+    from rig.camera import FrameFolder
+    from rig.capture import open_capture
+
+    cap = open_capture(capture_dir)
+    name = store.check_sample_id(cap.root.resolve().name)
+    frames = FrameFolder(cap.camera_frames, bayer=cap.rig.camera.bayer)
+    calib = calibration if calibration is not None else load_calibration(cap.root)
+    notes: list[str] = []
+    if calib is None:
+        notes.append(f"{name}: no {CALIBRATION_FILE}: rig.yaml's calibration, no test samples")
+        intr, T_cl, stations = cap.intrinsics, cap.T_cam_lidar, {}
+    else:
+        intr, T_cl, stations = calib.intrinsics, calib.T_cam_lidar, calib.stations
+    raw_intr = intr
+    if cfg.undistort and intr.dist:
+        from rig.camera import undistorted_intrinsics
+
+        intr = undistorted_intrinsics(raw_intr)
+    offset = int(cap.rig.camera.time_offset_ns)
+    lidar_t = np.asarray(frames.timestamps_ns, np.int64) - offset
+    station_of: dict[int, StationRef] = {}
+    in_window = np.zeros(len(frames), dtype=bool)
+    for spec in cap.rig.stations:
+        inside = (lidar_t >= spec.window_ns[0]) & (lidar_t <= spec.window_ns[1])
+        in_window |= inside
+        st = stations.get(spec.name)
+        if st is None:
+            if calib is not None:
+                notes.append(f"{name}: station {spec.name} not in the calibration: no test samples")
+            continue
+        if not st.accepted:
+            notes.append(f"{name}: station {spec.name} rejected by calibration ({st.verdict})")
+            continue
+        ref = StationRef(
+            spec.name, str(cap.scan_path(spec.name)), np.asarray(st.T_lidar_tls), st.verdict
+        )
+        for i in np.flatnonzero(inside):
+            station_of[int(i)] = ref
+    split_cfg = cfg.splits
+    wanted: dict[int, tuple[str, str, StationRef | None]] = {}
+    for i in range(len(frames)):
+        stem = Path(frames.frame(i).path).stem
+        if i in station_of:
+            st = station_of[i]
+            wanted[i] = (f"{name}_{st.name}_{stem}", "test", st)
+        if in_window[i] and not split_cfg.station_frames_in_train:
+            continue
+        split = _val_split(name, i // split_cfg.val_block_frames, split_cfg)
+        wanted.setdefault(i, (f"{name}_{stem}", split, None))
+        if wanted[i][1] == "test":  # a station frame also kept for training
+            wanted[-1 - i] = (f"{name}_{stem}", split, None)
+
+    def ref(i: int) -> FrameRef | None:
+        if not 0 <= i < len(frames):
+            return None
+        fr = frames.frame(i)
+        return FrameRef(str(fr.path), f"images/{name}/{Path(fr.path).stem}.png", frames.bayer)
+
+    def tasks() -> Iterator[LeadTask]:
+        from rig.association import points_for_frames
+        from rig.recording import open_recording
+
+        p = cfg.partial
+        window = int(p.window_ms * 1e6)
+        with open_recording(cap.lidar_recording) as rec:
+            stream = points_for_frames(rec, frames.timestamps_ns, window, int(p.max_offset_ms * 1e6),
+                                       offset)  # fmt: skip
+            for fp in stream:
+                i = fp.index
+                for key in (i, -1 - i):
+                    if key not in wanted or skip(wanted[key][0]):
+                        continue
+                    sid, split, st = wanted[key]
+                    yield LeadTask(
+                        sample_id=store.check_sample_id(sid), split=split, capture=name,
+                        frame=ref(i), prev=ref(i - 1), next=ref(i + 1),
+                        frame_name=Path(frames.frame(i).path).stem,
+                        timestamp_ns=int(fp.timestamp_ns), intrinsics=intr, raw_intrinsics=raw_intr,
+                        T_cam_lidar=T_cl,
+                        points_lidar=np.ascontiguousarray(fp.points.xyz, dtype=np.float32),
+                        lidar_ok=fp.ok, lidar_covered=fp.covered, station=st,
+                    )  # fmt: skip
+                if i >= max(wanted, default=-1):
+                    break
+
+    ids = tuple(store.check_sample_id(v[0]) for v in wanted.values())
+    return Plan(ids, tasks, tuple(notes))
+
+
+# --- executors ---------------------------------------------------------------------------------
+
+
+class Executor(Protocol):
+    """Runs `run_task` over tasks and yields results as they finish (any order)."""
+
+    def run(self, tasks: Iterable, ds: str, cfg: BuildConfig) -> Iterator[TaskResult]: ...
+
+
+class LocalExecutor:
+    """In-process for one worker; otherwise a pool of spawned processes (no fork: the parent
+    may hold threads, e.g. a progress bar). At most `workers * in_flight` tasks are pending, so
+    LiDAR windows do not pile up in memory."""
+
+    def __init__(self, workers: int, in_flight: int = 4, address: str | None = None) -> None:
+        self.workers, self.in_flight = workers, in_flight
+
+    def run(self, tasks: Iterable, ds: str, cfg: BuildConfig) -> Iterator[TaskResult]:
+        if self.workers == 1:
+            for t in tasks:
+                yield run_task(t, ds, cfg)
+            return
+        ctx = multiprocessing.get_context("spawn")
+        pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
+        try:
+            pending: set[cf.Future] = set()
+            it = iter(tasks)
+            limit = self.workers * self.in_flight
+            exhausted = False
+            while pending or not exhausted:
+                while not exhausted and len(pending) < limit:
+                    t = next(it, None)
+                    if t is None:
+                        exhausted = True
+                    else:
+                        pending.add(pool.submit(run_task, t, ds, cfg))
+                if not pending:
+                    break
+                done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    yield fut.result()
+        except cf.process.BrokenProcessPool:
+            raise BuildError(
+                "a worker process died (killed, out of memory, or the main script lacks the "
+                "`if __name__ == '__main__':` guard that spawned workers need)"
+            ) from None
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayExecutor:
+    """The same `run_task` as Ray remote calls (a cluster at `address`, or a local instance with
+    `workers` CPUs); at most `workers * in_flight` calls are pending."""
+
+    def __init__(self, workers: int, in_flight: int = 4, address: str | None = None) -> None:
+        try:
+            import ray
+        except ImportError as err:
+            raise BuildError(f"executor 'ray' needs the ray package ({err})") from None
+        self.ray = ray
+        self.workers, self.in_flight, self.address = workers, in_flight, address
+
+    def run(self, tasks: Iterable, ds: str, cfg: BuildConfig) -> Iterator[TaskResult]:
+        ray = self.ray
+        started = False
+        if not ray.is_initialized():
+            kwargs = {"address": self.address} if self.address else {"num_cpus": self.workers}
+            ray.init(include_dashboard=False, log_to_driver=False, **kwargs)
+            started = True
+        try:
+            remote = ray.remote(num_cpus=1)(run_task)
+            cfg_ref = ray.put(cfg)
+            pending: list = []
+            it = iter(tasks)
+            exhausted = False
+            limit = self.workers * self.in_flight
+            while pending or not exhausted:
+                while not exhausted and len(pending) < limit:
+                    t = next(it, None)
+                    if t is None:
+                        exhausted = True
+                    else:
+                        pending.append(remote.remote(t, ds, cfg_ref))
+                if not pending:
+                    break
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    yield ray.get(ref)
+        finally:
+            if started:
+                ray.shutdown()
+
+
+EXECUTORS: dict[str, type] = {"local": LocalExecutor, "ray": RayExecutor}
+
+
+# --- the build ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BuildSummary:
+    """What a build did. failures: (sample id, error) of the samples that could not be built."""
+
+    out: Path
+    planned: int
+    built: int
+    skipped: int
+    failed: int
+    failures: tuple[tuple[str, str], ...]
+    splits: dict[str, int]
+    seconds: float
+    notes: tuple[str, ...] = ()
+    task_seconds: float = 0.0
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.built / self.seconds if self.seconds > 0 else 0.0
+
+
+Progress = Callable[[str, int, int, TaskResult | None], None]  # (stage, done, total, result)
+
+
+def build_dataset(
+    out: str | Path,
+    *,
+    captures: Sequence[str | Path] = (),
+    kitti: str | Path | None = None,
+    cfg: BuildConfig | None = None,
+    calibrations: dict[str, CaptureCalibration] | None = None,
+    progress: Progress | None = None,
+) -> BuildSummary:
+    """Build (or resume) the dataset in `out` from rig captures and/or a KITTI raw tree.
+
+    calibrations: {capture folder: CaptureCalibration} to use instead of the captures'
+    calibration.yaml (tests, or a calibration kept elsewhere). progress(stage, done, total,
+    result) is called as samples finish ("build") and for the final steps ("finish").
+    """
+    if not captures and kitti is None:
+        raise BuildError("nothing to build: give capture folders and/or a KITTI root")
+    cfg = cfg or BuildConfig()
+    t0 = time.perf_counter()
+    out = store.init_dataset(out)
+    store.remove_stale_temporaries(out)
+    report = progress or (lambda *a: None)
+    with store.ManifestWriter(out) as manifest:
+        done_ids = {r.id for r in store.complete_records(out, store.read_manifest(out))}
+        plans = []
+        if kitti is not None:
+            plans.append(plan_kitti(kitti, cfg))
+        for c in captures:
+            calib = None if calibrations is None else calibrations.get(str(c))
+            plans.append(plan_capture(c, cfg, calib, skip=done_ids.__contains__))
+        planned = {i for p in plans for i in p.ids}
+        if len(planned) != sum(p.total for p in plans):
+            seen: set[str] = set()
+            dup = next(i for p in plans for i in p.ids if i in seen or seen.add(i))
+            raise BuildError(
+                f"sample id {dup!r} comes from two sources (two captures with the same folder "
+                "name?): sample ids must be unique"
+            )
+        to_run = planned - done_ids
+        total, skipped = len(planned), len(planned) - len(to_run)
+
+        def todo() -> Iterator:
+            for p in plans:
+                for t in p.tasks():
+                    if t.sample_id in to_run:
+                        yield t
+
+        executor = EXECUTORS[cfg.executor](cfg.workers, cfg.in_flight_per_worker, cfg.ray_address)
+        built, failures, task_s = 0, [], 0.0
+        report("build", 0, len(to_run), None)
+        for res in executor.run(todo(), str(out), cfg):
+            task_s += res.seconds
+            if res.record is not None and not store.complete_records(out, [res.record]):
+                res = TaskResult(res.sample_id, None, "files missing after the task", res.seconds)
+            if res.record is None:
+                failures.append((res.sample_id, res.error or "unknown error"))
+            else:
+                manifest.append(res.record)
+                built += 1
+            report("build", built + len(failures), len(to_run), res)
+        report("finish", 0, 1, None)
+        records = sorted(store.complete_records(out, store.read_manifest(out)), key=lambda r: r.id)
+        manifest.rewrite(records)
+        counts = store.write_splits(out, records)
+    from dataset import card
+
+    card.write_card(
+        out, records, pictures=cfg.card.pictures, histogram_samples=cfg.card.histogram_samples
+    )
+    report("finish", 1, 1, None)
+    return BuildSummary(
+        out=out, planned=total, built=built, skipped=skipped, failed=len(failures),
+        failures=tuple(failures), splits=counts, seconds=time.perf_counter() - t0,
+        notes=tuple(n for p in plans for n in p.notes), task_seconds=task_s,
+    )  # fmt: skip

@@ -1,0 +1,258 @@
+"""Tests of dataset.build: KITTI import, resumability (kill and resume), idempotence, failure
+reporting, executors, and a build from a simulated capture."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from dataset import store
+from dataset.build import BuildConfig, KittiConfig, build_dataset, plan_kitti
+from dataset.kitti import MODES, crop_size, read_velodyne
+from tests.dataset.test_kitti import (
+    DATE,
+    DRIVE,
+    HEIGHT,
+    WIDTH,
+    P_rect,
+    make_kitti_tree,
+    reference_projection,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+ALL_MODES = KittiConfig(modes=MODES)
+
+
+def _cfg(**kw) -> BuildConfig:
+    kw.setdefault("kitti", ALL_MODES)
+    kw.setdefault("fsync", False)
+    return BuildConfig(**kw)
+
+
+def _tree_hashes(ds: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(ds)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(ds.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_kitti_build_counts_modes_and_ground_truth(tmp_path):
+    root, splits = make_kitti_tree(tmp_path / "kitti")
+    cfg = _cfg(kitti=KittiConfig(modes=MODES, split_files={k: str(v) for k, v in splits.items()}))
+    s = build_dataset(tmp_path / "ds", kitti=root, cfg=cfg)
+    assert (s.planned, s.built, s.failed, s.skipped) == (24, 24, 0, 0)
+    assert s.splits == {"train": 16, "val": 0, "test": 8}
+    reader = store.DatasetReader(tmp_path / "ds")
+    assert sorted({r.resampling for r in reader.records}) == sorted(MODES)
+    by_id = {r.id: r for r in reader.records}
+    size = crop_size(P_rect("02")[:, :3], WIDTH, HEIGHT)
+    for r in reader.records:
+        s_ = reader.sample(reader.index_of(r.id))
+        frame = int(r.source.frame)
+        assert r.quality["gt_kind"] == ("improved" if frame in (1, 2, 3) else "velodyne")
+        x0, y0, x1, y1 = (int(v) for v in r.quality["window"].split(","))
+        assert (x1 - x0, y1 - y0) == size
+        inside = np.zeros_like(s_.gt, dtype=bool)
+        inside[y0:y1, x0:x1] = True
+        assert not s_.partial_depth[~inside].any()  # nothing outside the window
+        kept = s_.partial_depth > 0
+        np.testing.assert_array_equal(s_.partial_depth[kept], s_.gt[kept])  # resampled, not made up
+        if r.resampling in ("center", "random", "bottom"):
+            np.testing.assert_array_equal(s_.partial_depth[inside], s_.gt[inside])
+        if r.resampling == "bottom":
+            assert y1 == HEIGHT
+        np.testing.assert_allclose(s_.K, P_rect("02")[:, :3], rtol=1e-6)
+        assert (s_.prev_image is None) == (frame == 0)
+    # Frames without improved ground truth carry the projected Velodyne scan, as computed
+    # independently point by point.
+    r0 = by_id[f"{DRIVE}_0000000000_02_center"]
+    velo = read_velodyne(root / DATE / DRIVE / "velodyne_points" / "data" / "0000000000.bin")
+    gt0 = store.read_depth(tmp_path / "ds" / r0.gt)
+    want = reference_projection(velo)
+    assert (gt0 > 0).sum() == (want > 0).sum() == r0.quality["gt_pixels"]
+    np.testing.assert_allclose(gt0, want, rtol=1e-6)
+    assert store.read_split(tmp_path / "ds", "test")[0].startswith(f"{DRIVE}_0000000002_02")
+    assert (tmp_path / "ds" / "card.md").is_file()
+
+
+def test_rerun_is_idempotent_and_bad_inputs_are_counted(tmp_path):
+    root, _ = make_kitti_tree(tmp_path / "kitti")
+    # A frame with no improved ground truth and a truncated Velodyne scan cannot be built.
+    bad = root / DATE / DRIVE / "velodyne_points" / "data" / "0000000004.bin"
+    bad.write_bytes(bad.read_bytes()[:-5])
+    ds = tmp_path / "ds"
+    s1 = build_dataset(ds, kitti=root, cfg=_cfg())
+    assert (s1.planned, s1.built, s1.failed) == (24, 20, 4)
+    assert all("16-byte points" in err for _, err in s1.failures)
+    assert {sid.split("_02_")[0][-10:] for sid, _ in s1.failures} == {"0000000004"}
+    first = _tree_hashes(ds)
+    s2 = build_dataset(ds, kitti=root, cfg=_cfg())
+    assert (s2.built, s2.skipped, s2.failed) == (0, 20, 4)
+    assert _tree_hashes(ds) == first  # nothing rewritten differently
+
+
+def test_two_processes_build_the_same_dataset(tmp_path):
+    root, _ = make_kitti_tree(tmp_path / "kitti", n_frames=4)
+    build_dataset(tmp_path / "one", kitti=root, cfg=_cfg(workers=1))
+    s = build_dataset(tmp_path / "two", kitti=root, cfg=_cfg(workers=2))
+    assert s.built == 16
+    assert _tree_hashes(tmp_path / "one") == _tree_hashes(tmp_path / "two")
+
+
+def test_kill_and_resume_gives_the_same_dataset_as_a_clean_build(tmp_path):
+    root, _ = make_kitti_tree(tmp_path / "kitti", n_frames=30)
+    total = plan_kitti(root, _cfg(fsync=True)).total
+    clean = tmp_path / "clean"
+    build_dataset(clean, kitti=root, cfg=_cfg(fsync=True))
+    killed = tmp_path / "killed"
+    code = (
+        "import sys; from dataset.build import BuildConfig, KittiConfig, build_dataset;"
+        "from dataset.kitti import MODES;"
+        "build_dataset(sys.argv[1], kitti=sys.argv[2], cfg=BuildConfig(kitti=KittiConfig(modes=MODES)))"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, str(killed), str(root)], cwd=ROOT)
+    manifest = killed / store.MANIFEST_FILE
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and proc.poll() is None:
+        if manifest.is_file() and manifest.read_bytes().count(b"\n") >= total // 4:
+            break
+        time.sleep(0.002)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial_lines = manifest.read_bytes().count(b"\n")
+    assert total // 4 <= partial_lines < total, "the build was not killed midway"
+    # Whatever the kill left: every complete manifest line's files exist.
+    recs = store.read_manifest(killed)
+    assert store.complete_records(killed, recs) == recs
+    s = build_dataset(killed, kitti=root, cfg=_cfg(fsync=True))
+    assert s.skipped == len(recs) and s.built == total - len(recs) and s.failed == 0
+    assert (killed / store.MANIFEST_FILE).read_bytes() == (clean / store.MANIFEST_FILE).read_bytes()
+    assert _tree_hashes(killed) == _tree_hashes(clean)
+
+
+def test_config_is_strict():
+    with pytest.raises(ValidationError, match="extra"):
+        BuildConfig.model_validate({"workers": 2, "wokers": 3})
+    with pytest.raises(ValidationError, match="extra"):
+        BuildConfig.model_validate({"ground_truth": {"splat_scal": 2.0}})
+    with pytest.raises(ValidationError, match="odd"):
+        BuildConfig.model_validate({"partial": {"visibility_kernel": 4}})
+    with pytest.raises(ValidationError):
+        BuildConfig.model_validate({"kitti": {"modes": ["left"]}})
+
+
+@pytest.mark.slow
+def test_ray_executor_runs_the_same_tasks(tmp_path):
+    pytest.importorskip("ray", reason="ray is not installed")
+    root, _ = make_kitti_tree(tmp_path / "kitti", n_frames=3)
+    build_dataset(tmp_path / "local", kitti=root, cfg=_cfg(kitti=KittiConfig()))
+    s = build_dataset(
+        tmp_path / "ray", kitti=root, cfg=_cfg(kitti=KittiConfig(), workers=2, executor="ray")
+    )
+    assert s.built == 3 and s.failed == 0
+    assert _tree_hashes(tmp_path / "local") == _tree_hashes(tmp_path / "ray")
+
+
+# --- a simulated capture -------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_capture(tmp_path_factory):
+    """A `tiny` simulated capture of a seed the renderer was not tuned on."""
+    sim = pytest.importorskip("rig.sim", reason="the simulator is not available")
+    out = tmp_path_factory.mktemp("sim") / "cap"
+    sim.simulate(out, "tiny", 5)
+    return out
+
+
+def _truth_calibration(capture: Path):
+    import yaml
+
+    from dataset.build import CaptureCalibration, StationCalibration
+    from rig.capture import open_capture
+
+    truth = yaml.safe_load((capture / "truth" / "truth.yaml").read_text())
+    stations = {
+        s["name"]: StationCalibration(s["name"], np.array(s["T_lidar_tls"]), True, "exact")
+        for s in truth["stations"]
+    }
+    calib = CaptureCalibration(
+        open_capture(capture).intrinsics, np.array(truth["T_cam_lidar"]), stations
+    )
+    return calib, truth
+
+
+@pytest.mark.slow
+def test_simulated_capture_builds_train_and_test_samples(tiny_capture, tmp_path):
+    from dataset.render import score_ground_truth
+
+    calib, truth = _truth_calibration(tiny_capture)
+    ds = tmp_path / "ds"
+    s = build_dataset(ds, captures=[str(tiny_capture)], cfg=_cfg(kitti=KittiConfig(), undistort=False),
+                      calibrations={str(tiny_capture): calib})  # fmt: skip
+    station_frames = {f for st in truth["stations"] for f in st["frames"]}
+    n_frames = len(list((tiny_capture / "camera").glob("*.png")))
+    assert s.failed == 0
+    assert s.splits["test"] == len(station_frames)
+    assert s.splits["train"] + s.splits["test"] <= n_frames  # frames of the stations' windows
+    reader = store.DatasetReader(ds)
+    train = [r for r in reader.records if r.split == "train"]
+    assert all(r.gt is None and r.quality["lidar_ok"] for r in train)
+    assert {r.source.frame for r in train}.isdisjoint(station_frames)
+    sample = reader.sample(reader.index_of(train[len(train) // 2].id))
+    assert sample.prev_image is not None and sample.next_image is not None
+    assert (sample.partial_depth > 0).mean() > 0.02  # the Tele-15 window in a 41 x 31 deg frame
+    gts, truths, partial_err = [], [], []
+    for r in (r for r in reader.records if r.split == "test"):
+        truth_depth = np.load(tiny_capture / "truth" / "depth" / f"{r.source.frame}.npy")
+        gts.append(store.read_depth(ds / r.gt))
+        truths.append(truth_depth)
+        part = store.read_depth(ds / r.partial_depth)
+        both = (part > 0) & (truth_depth > 0)
+        partial_err.append(np.abs(part[both] - truth_depth[both]) / truth_depth[both])
+    # The Tele-15 points land where the camera sees them (the vehicle stands still here); a
+    # point's depth differs from its pixel centre's by up to half a pixel of the depth gradient
+    # (2 % per pixel on the road at this resolution).
+    partial_err = np.concatenate(partial_err)
+    assert np.median(partial_err) < 0.02 and np.mean(partial_err < 0.05) > 0.9
+    score = score_ground_truth(np.concatenate(gts), np.concatenate(truths))
+    rel = np.abs(np.concatenate(gts) - np.concatenate(truths)) / np.maximum(
+        np.concatenate(truths), 1e-6
+    )
+    valid = np.concatenate(gts) > 0
+    # The tiny preset's scanner steps 0.4 degrees (about two camera pixels) and cars drive
+    # through its scan: where the ground truth is given it is right for the vast majority of
+    # pixels (median error), leaks stay at a few per cent at this resolution, and coverage is
+    # far below the 70 % target (bench/bench_build.py prints the figures of larger presets).
+    assert np.median(rel[valid]) < 0.001, score
+    assert score.mean_rel_error < 0.01, score
+    assert score.leak_fraction < 0.03, score
+    assert score.coverage > 0.3, score
+
+
+@pytest.mark.slow
+def test_stations_without_an_accepted_calibration_give_no_test_samples(tiny_capture):
+    from dataset.build import StationCalibration, plan_capture
+
+    plan = plan_capture(tiny_capture, BuildConfig())
+    assert any("no calibration.yaml" in n for n in plan.notes)
+    assert plan.ids and not any("ScanPos" in i for i in plan.ids)
+    calib, truth = _truth_calibration(tiny_capture)
+    first, second = (s["name"] for s in truth["stations"])
+    rejected = dict(calib.stations)
+    rejected[first] = StationCalibration(first, rejected[first].T_lidar_tls, False, "fitness 0.2")
+    calib = type(calib)(calib.intrinsics, calib.T_cam_lidar, rejected)
+    plan = plan_capture(tiny_capture, BuildConfig(), calib)
+    assert any(f"{first} rejected by calibration (fitness 0.2)" in n for n in plan.notes)
+    tests = [i for i in plan.ids if "ScanPos" in i]
+    assert tests and all(second in i for i in tests)
