@@ -10,12 +10,16 @@ STAMP := $(VENV)/.installed
 
 setup: $(STAMP)
 
+LOG := $(VENV)/install.log
+
 $(STAMP): pyproject.toml
 	@bash .ci/system-deps
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	@$(BIN)/python -m pip install -q --upgrade pip
-	@$(BIN)/python -m pip install -q "$(TORCH_SPEC)"
-	@$(BIN)/python -m pip install -q -e ".[dev,train]"
+	@echo "setting up $(VENV) (log: $(LOG))"
+	@( $(BIN)/python -m pip install --upgrade pip \
+	   && $(BIN)/python -m pip install "$(TORCH_SPEC)" \
+	   && $(BIN)/python -m pip install -e ".[dev,train,ray]" ) > $(LOG) 2>&1 \
+	   || { tail -n 40 $(LOG); echo "set-up failed; see $(LOG)"; exit 1; }
 	@touch $(STAMP)
 
 demo: setup

@@ -16,7 +16,9 @@ EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
 
-def _run(body: Callable[[argparse.Namespace], int | None], parser: argparse.ArgumentParser, argv) -> int:
+def _run(
+    body: Callable[[argparse.Namespace], int | None], parser: argparse.ArgumentParser, argv
+) -> int:
     """Parse, run, and turn the package's errors into a one-line message and exit code 2."""
     from rig.errors import LeadError
 
@@ -30,7 +32,10 @@ def _run(body: Callable[[argparse.Namespace], int | None], parser: argparse.Argu
         print(f"{parser.prog}: error: no such file: {err.filename}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except IsADirectoryError as err:
-        print(f"{parser.prog}: error: expected a file, got a directory: {err.filename}", file=sys.stderr)
+        print(
+            f"{parser.prog}: error: expected a file, got a directory: {err.filename}",
+            file=sys.stderr,
+        )
         return EXIT_BAD_INPUT
     except PermissionError as err:
         print(f"{parser.prog}: error: permission denied: {err.filename}", file=sys.stderr)
@@ -70,3 +75,939 @@ def _add_version(parser: argparse.ArgumentParser) -> None:
 def main_entry(main: Callable[[Sequence[str] | None], int]) -> Callable[[], None]:
     """Wrap a `<name>_main(argv)` as a console-script entry point."""
     return lambda: _exit(main(None))
+
+
+# --- lead-record ---------------------------------------------------------------------------------
+
+
+def _record_parser() -> argparse.ArgumentParser:
+    p = _parser(
+        "lead-record",
+        "Record a live Livox Tele-15 (SDK-1) to an LVX or pcap file.\n\n"
+        "Connects (handshake, heartbeat, start sampling), optionally sets the LiDAR's UTC from a\n"
+        "GNSS receiver's NMEA RMC sentences, and records until --duration, --packets or Ctrl-C\n"
+        "(which leaves a complete file). Example:\n"
+        "  lead-record drive.lvx --lidar-ip 192.168.1.12 --host-ip 192.168.1.50 --duration 60",
+    )
+    p.add_argument("out", help="output file, .lvx or .pcap")
+    who = p.add_mutually_exclusive_group()
+    who.add_argument("--lidar-ip", help="the LiDAR's IPv4 address")
+    who.add_argument("--discover", action="store_true", help="wait for the LiDAR's broadcast")
+    p.add_argument("--host-ip", help="this host's address on the LiDAR's network (default: found)")
+    p.add_argument("--data-port", type=int, default=56001, help="host data/IMU port (0: any)")
+    p.add_argument("--cmd-port", type=int, default=55501, help="host command port (0: any)")
+    p.add_argument("--lidar-port", type=int, default=65000, help="the LiDAR's command port")
+    p.add_argument("--broadcast-port", type=int, default=55000, help="port for --discover")
+    p.add_argument("--discover-timeout", type=float, default=3.0, metavar="S")
+    p.add_argument(
+        "--timeout", type=float, default=0.5, metavar="S", help="wait per try for an ACK (3 tries)"
+    )
+    p.add_argument("--broadcast-code", default="", help="LVX device code without --discover")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--packets", type=int, metavar="N", help="stop after N good packets")
+    p.add_argument("--gnss", metavar="SERIAL_URL", help="NMEA serial port, e.g. /dev/ttyUSB0")
+    p.add_argument("--baud", type=int, default=9600, help="GNSS baud rate (8N1)")
+    p.add_argument(
+        "--no-control", action="store_true", help="only listen on the data port (no handshake)"
+    )
+    _add_version(p)
+    return p
+
+
+def _record_local_ip(lidar_ip: str, port: int) -> str:
+    """The host address the OS routes to the LiDAR from (a UDP connect sends nothing)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.connect((lidar_ip, port))
+        return s.getsockname()[0]
+
+
+def _record(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from rich.console import Console
+    from rich.live import Live
+
+    from rig.control import LidarControl
+    from rig.errors import ControlError, FormatError, RigError
+    from rig.gnss import GnssTimeSync
+    from rig.receiver import UdpReceiver, write_batch_lvx, write_batch_pcap
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".lvx", ".pcap"):
+        raise FormatError(f"output must end in .lvx or .pcap, got {out.name!r}")
+    if not args.no_control and not (args.lidar_ip or args.discover):
+        raise RigError("give --lidar-ip or --discover (or --no-control to only listen)")
+    if args.gnss and args.no_control:
+        raise RigError("--gnss needs the control link to send set-UTC; drop --no-control")
+    for name in ("duration", "packets"):
+        if getattr(args, name) is not None and getattr(args, name) <= 0:
+            raise RigError(f"--{name} must be > 0, got {getattr(args, name)}")
+    err = Console(stderr=True)
+    control = sync = None
+    code, lidar_ip, lidar_port, host_ip = args.broadcast_code, args.lidar_ip, args.lidar_port, None
+    interrupted = False
+    with UdpReceiver(args.host_ip or "0.0.0.0", args.data_port) as rx:
+        try:
+            if not args.no_control:
+                control = LidarControl(
+                    lidar_port=args.lidar_port,
+                    broadcast_port=args.broadcast_port,
+                    timeout_s=args.timeout,
+                )
+                if args.discover:
+                    found = control.discover(args.discover_timeout)
+                    lidar_ip, lidar_port, code = found.ip, found.port, found.info.broadcast_code
+                    err.print(f"found LiDAR {code or '(no code)'} at {lidar_ip}:{lidar_port}")
+                host_ip = args.host_ip or _record_local_ip(lidar_ip, lidar_port)
+                control.connect(
+                    lidar_ip, host_ip, rx.port, args.cmd_port, rx.port, lidar_port=lidar_port
+                )
+            if args.gnss:
+                sync = GnssTimeSync.open(args.gnss, args.baud, control=control)
+            dst = (host_ip or (args.host_ip or "0.0.0.0"), rx.port)
+            if out.suffix.lower() == ".pcap":
+                from rig.pcap import PcapWriter
+
+                writer = PcapWriter(out)
+                sink = lambda batch: write_batch_pcap(writer, batch, dst)  # noqa: E731
+            else:
+                from rig.lvx import LvxDevice, LvxWriter
+
+                writer = LvxWriter(out, [LvxDevice(broadcast_code=code, device_type=2)], 50)
+                sink = lambda batch: write_batch_lvx(writer, batch)  # noqa: E731
+            with writer:
+                rx.start(duration_s=args.duration, max_packets=args.packets)
+                if control is not None:
+                    control.start_sampling()
+                if sync is not None:
+                    sync.start()
+                ctrl_c = _RecordCtrlC(rx.stop)
+                try:
+                    with Live(console=err, refresh_per_second=4, transient=True) as live:
+                        for batch in rx.batches():
+                            sink(batch)
+                            live.update(_record_status(rx.stats(), control, sync))
+                finally:
+                    interrupted = ctrl_c.restore()
+                stats = rx.stats()
+                if stats.packets == 0:
+                    writer.abort()
+                    raise RigError(
+                        f"no Livox packets arrived on {rx.address[0]}:{rx.port} "
+                        f"in {stats.elapsed_s:.1f} s; nothing written"
+                    )
+        finally:
+            if sync is not None:
+                sync.stop()
+            if control is not None:
+                try:
+                    if control.connected:
+                        control.stop_sampling()
+                except ControlError as e:
+                    err.print(f"lead-record: warning: {e}")
+                control.close()
+    print(f"recorded {out} ({writer.count} packets){' - interrupted' if interrupted else ''}")
+    print(_record_status(stats, control, sync, final=True))
+    return 0
+
+
+class _RecordCtrlC:
+    """The first Ctrl-C calls `stop` (the recording ends after writing what was received, never in
+    the middle of a write); a second one interrupts as usual. `restore()` says whether it fired."""
+
+    def __init__(self, stop: Callable[[], None]) -> None:
+        import signal
+        import threading
+
+        self.fired = False
+        self._stop = stop
+        self._previous = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        import signal
+
+        self.fired = True
+        signal.signal(signal.SIGINT, self._previous)
+        self._stop()
+
+    def restore(self) -> bool:
+        import signal
+
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+        return self.fired
+
+
+def _record_status(stats, control, sync, *, final: bool = False) -> str:
+    rate = stats.points / stats.elapsed_s if stats.elapsed_s > 0 else 0.0
+    parts = [
+        f"packets {stats.packets}",
+        f"bytes {stats.bytes}",
+        f"points/s {rate:,.0f}",
+        f"bad {stats.bad_count}" + (f" {stats.bad}" if stats.bad and final else ""),
+        f"gaps {stats.gaps} ({stats.missing} missing)",
+        f"time jumps {stats.time_jumps}",
+        f"duration {stats.elapsed_s:.1f} s",
+    ]
+    if control is not None and control.heartbeats_missed:
+        parts.append(f"heartbeats missed {control.heartbeats_missed}")
+    if sync is not None:
+        parts.append(f"set-UTC {sync.synced} (RMC {sync.rmc}, void {sync.void}, bad {sync.bad})")
+    return "  ".join(parts)
+
+
+def record_main(argv: Sequence[str] | None = None) -> int:
+    """lead-record: record a live Livox sensor to LVX or pcap."""
+    return _run(_record, _record_parser(), argv)
+
+
+# --- lead-inspect / lead-convert (recorded Livox files) ------------------------------------------
+
+
+def _recording_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        metavar="N",
+        help="pcap only: UDP destination port of the Livox data (the SDK's data port is 56001); "
+        "default: every UDP datagram that looks like a Livox packet",
+    )
+    parser.add_argument(
+        "--lenient",
+        action="store_true",
+        help="skip and count malformed records and packets instead of stopping at the first",
+    )
+
+
+class _LazyVersion(argparse.Action):
+    """--version that looks the version up only when asked: importlib.metadata costs ~30 ms of
+    start-up, a measurable share of lead-inspect's budget."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, **kwargs) -> None:
+        kwargs.setdefault("help", "show the version and exit")
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(f"{parser.prog} {_version()}")
+        parser.exit()
+
+
+def inspect_main(argv: Sequence[str] | None = None) -> int:
+    """lead-inspect: summarise a pcap, pcapng or LVX recording of a Livox sensor."""
+    parser = _parser(
+        "lead-inspect",
+        "Summarise a recorded Livox file (pcap, pcapng, LVX 1.0/1.1): packets by data type, real\n"
+        "and no-return points, tags, stamps and packet spacing, field of view, status word, bad\n"
+        "and skipped traffic.",
+    )
+    parser.add_argument("--version", action=_LazyVersion)
+    parser.add_argument("path", help="the recording (.pcap, .pcapng, .lvx)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    _recording_args(parser)
+
+    def body(args: argparse.Namespace) -> int:
+        from rig.recording import open_recording, summarize
+
+        with open_recording(args.path, port=args.port, strict=not args.lenient) as rec:
+            summary = summarize(rec)
+        if args.json:
+            _print_json(summary)
+        else:
+            _print_inspect_table(summary)
+        return 0
+
+    return _run(body, parser, argv)
+
+
+def _print_inspect_table(s: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    def fmt(v) -> str:
+        if isinstance(v, float):
+            return f"{v:,.6g}"
+        if isinstance(v, list):  # [min, max] extents; 3-vectors in parentheses
+            if len(v) == 2:
+                return " .. ".join(fmt(x) for x in v)
+            return "(" + ", ".join(fmt(x) for x in v) + ")"
+        if isinstance(v, dict):
+            return ", ".join(f"{k}: {fmt(x)}" for k, x in v.items()) or "-"
+        return "-" if v is None else f"{v:,}" if isinstance(v, int) else str(v)
+
+    table = Table(title=f"{s['path']} ({s['format']} {s['version']})", show_header=False)
+    table.add_column("field", style="bold")
+    table.add_column("value")
+    rows = [
+        ("packets", f"{s['packets']:,} ({s['point_packets']:,} point, {s['imu_packets']:,} IMU)"),
+        ("data types", fmt(s["data_types"])),
+        ("timestamp type", fmt(s["timestamp_types"])),
+        ("points", f"{s['points']:,} real returns, {s['zero_points']:,} no-return slots"),
+        ("tags", fmt(s["tags"])),
+        ("first / last stamp ns", f"{fmt(s['first_stamp_ns'])} / {fmt(s['last_stamp_ns'])}"),
+        ("duration s", fmt(s["duration_s"])),
+        ("point rate Hz", fmt(s["point_rate_hz"])),
+        ("packet spacing ns", fmt(s["packet_spacing_ns"])),
+        ("mean xyz m", fmt(s["mean_xyz"])),
+        ("range m", fmt(s["range_m"])),
+        ("fov deg", fmt(s["fov_deg"])),
+        ("status", fmt(s["status"])),
+        ("first IMU", fmt(s["imu_first"])),
+        ("bad packets", fmt(s["bad_packets"])),
+        ("skipped", fmt(s["skipped"])),
+    ]
+    for device in s["devices"]:
+        rows.append((f"device {device['device_index']}", fmt(device)))
+    for name, value in rows:
+        table.add_row(name, value)
+    Console().print(table)
+
+
+def convert_main(argv: Sequence[str] | None = None) -> int:
+    """lead-convert: pcap/pcapng <-> LVX v1.1, and export of points to PLY, LAS or CSV."""
+    parser = _parser(
+        "lead-convert",
+        "Convert a Livox recording by OUT's suffix: .pcap (libpcap, ns) or .lvx (LVX 1.1) copy the\n"
+        "datagrams bit for bit and in order; .ply, .las (1.4, format 6) and .csv export the real\n"
+        "returns (LiDAR frame, metres).",
+    )
+    parser.add_argument("--version", action=_LazyVersion)
+    parser.add_argument("input", metavar="IN", help="a .pcap, .pcapng or .lvx recording")
+    parser.add_argument("output", metavar="OUT", help="the output: .pcap, .lvx, .ply, .las, .csv")
+    _recording_args(parser)
+
+    def body(args: argparse.Namespace) -> int:
+        from rig.export import convert_recording
+
+        progress, done = _convert_progress()
+        try:
+            result = convert_recording(
+                args.input, args.output, port=args.port, strict=not args.lenient, progress=progress
+            )
+        finally:
+            done()
+        what = f"{result.points:,} points" if result.points else f"{result.datagrams:,} datagrams"
+        extra = ""
+        if result.bad:
+            extra += f", bad {result.bad}"
+        if result.skipped:
+            extra += f", skipped {result.skipped}"
+        print(f"{parser.prog}: wrote {what} to {result.output}{extra}", file=sys.stderr)
+        return 0
+
+    return _run(body, parser, argv)
+
+
+def _convert_progress():
+    """A rich counter on stderr when it is a terminal; otherwise nothing."""
+    if not sys.stderr.isatty():
+        return None, lambda: None
+    from rich.progress import Progress, SpinnerColumn, TextColumn
+
+    bar = Progress(SpinnerColumn(), TextColumn("{task.description} {task.completed:,.0f}"))
+    task = bar.add_task("converting")
+    bar.start()
+    return (lambda n: bar.update(task, completed=n)), bar.stop
+
+
+# --- lead-intrinsics (camera calibration from ChArUco views) -------------------------------------
+
+
+def intrinsics_main(argv: Sequence[str] | None = None) -> int:
+    """lead-intrinsics: calibrate a camera's K and distortion from a folder of ChArUco views."""
+    parser = _parser(
+        "lead-intrinsics",
+        "Calibrate pinhole + distortion intrinsics (OpenCV model) from the ChArUco board views in\n"
+        "a frames folder (images + timestamps.csv), and report the reprojection error. With\n"
+        "--print-board, write a printable board image instead.",
+    )
+    _add_version(parser)
+    parser.add_argument("frames", nargs="?", help="frames folder holding timestamps.csv")
+    parser.add_argument(
+        "--board",
+        nargs=4,
+        required=True,
+        metavar=("COLS", "ROWS", "SQUARE_M", "MARKER_M"),
+        help="squares across and down, square and marker side in metres",
+    )
+    parser.add_argument("--dictionary", default="DICT_5X5_100", help="ArUco dictionary name")
+    parser.add_argument(
+        "--legacy", action="store_true", help="board printed with the pre-4.6 OpenCV layout"
+    )
+    parser.add_argument("--bayer", choices=["RG", "BG", "GR", "GB"], help="demosaic frames")
+    parser.add_argument(
+        "--raw-shape", nargs=3, type=int, metavar=("W", "H", "BITS"), help="layout of .raw frames"
+    )
+    parser.add_argument("--every", type=int, default=1, metavar="N", help="use every N-th frame")
+    parser.add_argument(
+        "--n-dist", type=int, choices=[4, 5, 8], default=5, help="distortion coefficients"
+    )
+    parser.add_argument("--min-corners", type=int, default=8, help="corners a view needs")
+    parser.add_argument(
+        "--max-view-error", type=float, metavar="PX", help="drop views above this RMS and refit"
+    )
+    parser.add_argument("--out", metavar="YAML", help="write intrinsics + calibration report")
+    parser.add_argument("--print-board", metavar="PNG", help="write the board image and exit")
+    parser.add_argument("--px-per-square", type=int, default=100, help="for --print-board")
+
+    def body(args: argparse.Namespace) -> int:
+        from rig.charuco import CharucoBoardSpec, board_image, calibrate_intrinsics
+        from rig.errors import CameraError
+
+        cols, rows, square, marker = args.board
+        try:
+            size = (int(cols), int(rows), float(square), float(marker))
+        except ValueError as err:
+            raise CameraError(f"--board: expected COLS ROWS SQUARE_M MARKER_M, got {err}") from err
+        spec = CharucoBoardSpec(*size, dictionary=args.dictionary, legacy=args.legacy)
+        if args.print_board:
+            _intrinsics_write_png(args.print_board, board_image(spec, args.px_per_square))
+            print(f"{parser.prog}: wrote the board to {args.print_board}", file=sys.stderr)
+            return 0
+        if not args.frames:
+            parser.error("give a frames folder (or --print-board)")
+        if args.every < 1:
+            parser.error("--every must be >= 1")
+        report = _intrinsics_calibrate(args, spec, calibrate_intrinsics)
+        if args.out:
+            _intrinsics_write_yaml(args.out, report)
+        _print_json(report)
+        return 0
+
+    return _run(body, parser, argv)
+
+
+def _intrinsics_calibrate(args, spec, calibrate_intrinsics):
+    from rig.camera import FrameFolder
+
+    frames = FrameFolder(args.frames, bayer=args.bayer, raw_shape=args.raw_shape)
+    picked = range(0, len(frames), args.every)
+    advance, done = _convert_progress()
+
+    def images():
+        for n, i in enumerate(picked, start=1):
+            yield frames.load(i)
+            if advance is not None:
+                advance(n)
+
+    try:
+        result = calibrate_intrinsics(
+            spec,
+            images(),
+            min_corners=args.min_corners,
+            n_dist=args.n_dist,
+            max_view_error_px=args.max_view_error,
+        )
+    finally:
+        done()
+    index = list(picked)
+    report = {
+        "intrinsics": result.intrinsics.to_dict(),
+        "rms_px": result.rms_px,
+        "fov_deg": list(result.intrinsics.fov_deg),
+        "board": spec.to_dict(),
+        "frames": str(args.frames),
+        "views_used": [index[i] for i in result.views_used],
+        "per_view_rms_px": [float(e) for e in result.per_view_errors_px],
+        "views_rejected": {
+            str(index[i]): reason
+            for i, reason in zip(result.views_rejected, result.rejection_reasons)
+        },
+    }
+    return report
+
+
+def _intrinsics_write_yaml(path: str, report: dict) -> None:
+    import yaml
+
+    from rig.recording import OutputFile
+
+    with OutputFile(path) as out:
+        out.file.write(yaml.safe_dump(report, sort_keys=False).encode())
+
+
+def _intrinsics_write_png(path: str, image) -> None:
+    import cv2
+
+    from rig.camera import CameraError
+    from rig.recording import OutputFile
+
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise CameraError("could not encode the board image as PNG")
+    with OutputFile(path) as out:
+        out.file.write(buf.tobytes())
+
+
+# --- lead-simulate (the rig simulator) -----------------------------------------------------------
+
+
+def simulate_main(argv: Sequence[str] | None = None) -> int:
+    """lead-simulate: simulate a Tele-15 + camera + VZ-2000 capture of a procedural street."""
+    parser = _parser(
+        "lead-simulate",
+        "Simulate a capture of a procedural street (different per seed) by a Livox Tele-15, a\n"
+        "camera and a Riegl VZ-2000, in the capture layout the tools read (see\n"
+        "docs/capture-layout.md): OUT/rig.yaml, lidar/, camera/, tls/, gnss/, and the ground\n"
+        "truth in OUT/truth/. Same seed, same bytes. The run writes into a temporary folder\n"
+        "beside OUT and renames it at the end.",
+    )
+    parser.add_argument("--version", action=_LazyVersion)
+    parser.add_argument("out", metavar="OUT", help="the capture folder to create")
+    parser.add_argument(
+        "--preset",
+        choices=("tiny", "demo", "full"),
+        default="demo",
+        help="size: tiny (tests, seconds), demo (README demo), full (1536x1024, dense scans)",
+    )
+    parser.add_argument("--seed", type=int, default=0, metavar="N", help="the street (default 0)")
+    parser.add_argument(
+        "--formats",
+        default="pcap,lvx",
+        metavar="LIST",
+        help="LiDAR containers, comma separated, from pcap,lvx; the first is the one rig.yaml "
+        "names (default pcap,lvx)",
+    )
+    parser.add_argument(
+        "--bayer",
+        choices=("RG", "BG", "GR", "GB"),
+        default=None,
+        help="write camera frames as single-channel Bayer mosaics of this pattern (PNG)",
+    )
+    parser.add_argument(
+        "--time-sync",
+        choices=("ptp", "gps"),
+        default="ptp",
+        help="LiDAR time stamps: ptp (type 1, default) or gps (type 3, PPS + GPRMC)",
+    )
+    parser.add_argument("--force", action="store_true", help="replace OUT if it is not empty")
+
+    def body(args: argparse.Namespace) -> int:
+        import signal
+
+        from rig.errors import RigError
+        from rig.sim import simulate
+
+        formats = [f.strip() for f in args.formats.split(",") if f.strip()]
+        if args.seed < 0:
+            raise RigError(f"--seed must be a non-negative integer, got {args.seed}")
+
+        # a `kill` should clean up like Ctrl-C: the temporary folder goes, OUT is untouched
+        def terminate(signum, frame):
+            raise KeyboardInterrupt
+
+        previous = signal.signal(signal.SIGTERM, terminate)
+        progress, done = _simulate_progress()
+        try:
+            result = simulate(
+                args.out,
+                args.preset,
+                args.seed,
+                formats=formats,
+                bayer=args.bayer,
+                time_sync=args.time_sync,
+                force=args.force,
+                progress=progress,
+            )
+        finally:
+            done()
+            signal.signal(signal.SIGTERM, previous)
+        _print_simulate_summary(result)
+        return 0
+
+    return _run(body, parser, argv)
+
+
+_SIM_STAGES = {
+    "scene": "street and drive",
+    "lidar": "Tele-15 packets",
+    "camera": "camera frames",
+    "tls": "VZ-2000 scans",
+    "gnss": "GNSS log",
+    "truth": "truth and rig.yaml",
+}
+
+
+def _simulate_progress():
+    """One rich progress bar per stage on stderr when it is a terminal; otherwise nothing."""
+    if not sys.stderr.isatty():
+        return None, lambda: None
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(
+        TextColumn("{task.description:<20}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+    )
+    tasks: dict[str, int] = {}
+
+    def update(stage: str, done: int, total: int) -> None:
+        if stage not in tasks:
+            tasks[stage] = bar.add_task(_SIM_STAGES.get(stage, stage), total=max(total, 1))
+        bar.update(tasks[stage], completed=done, total=max(total, 1))
+
+    bar.start()
+    return update, bar.stop
+
+
+def _print_simulate_summary(result) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(
+        title=f"lead-simulate: {result.preset} preset, seed {result.seed} -> {result.out_dir}"
+    )
+    table.add_column("stage")
+    table.add_column("items", justify="right")
+    table.add_column("seconds", justify="right")
+    table.add_column("rate", justify="right")
+    for s in result.stages:
+        rate = f"{s.rate:,.1f} {s.unit}/s" if s.name in ("lidar", "camera", "tls") else ""
+        table.add_row(
+            _SIM_STAGES.get(s.name, s.name), f"{s.items:,} {s.unit}", f"{s.seconds:.2f}", rate
+        )
+    table.add_row("total", "", f"{sum(s.seconds for s in result.stages):.2f}", "")
+    Console().print(table)
+    c = result.counts
+    print(
+        f"LiDAR {c['lidar_packets']:,} point packets ({c['lidar_returns']:,} returns), "
+        f"{c['imu_packets']:,} IMU; camera {c['camera_frames']:,} frames "
+        f"({c['station_frames']:,} at stations); TLS {c['tls_points']:,} points"
+    )
+
+
+# --- lead-train / lead-eval (model/) ---------------------------------------------------------
+
+
+def _load_config_file(path) -> dict:
+    """A YAML (or JSON) mapping of config overrides."""
+    from pathlib import Path
+
+    import yaml
+
+    from model.errors import ModelError
+
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except yaml.YAMLError as err:
+        raise ModelError(f"{path}: not valid YAML ({err})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ModelError(f"{path}: expected a mapping of config keys, got {type(data).__name__}")
+    return data
+
+
+def train_main(argv: Sequence[str] | None = None) -> int:
+    """lead-train DS --out RUN [--config FILE] [--preset tiny|cpu|paper] [--resume] [--dump-config]"""
+    parser = _parser(
+        "lead-train",
+        "Train the LEAD extender on a dataset folder: the self-supervised teacher (STN), then\n"
+        "the propagative generator (PPG) with its discriminators. Checkpoints, the resolved\n"
+        "config, losses.jsonl and TensorBoard logs go into RUN; RUN/model.pt is the result.\n"
+        "Several GPUs: torchrun --nproc_per_node N $(which lead-train) DS --out RUN ...",
+    )
+    parser.add_argument("dataset", nargs="?", help="dataset folder (lead-build-dataset output)")
+    parser.add_argument("--out", help="run folder (checkpoints, logs, model.pt)")
+    parser.add_argument("--config", help="YAML file of config overrides (applied over the preset)")
+    parser.add_argument(
+        "--preset",
+        choices=["tiny", "cpu", "paper"],
+        help="named settings (default: the paper's defaults)",
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="continue RUN from its latest checkpoint"
+    )
+    parser.add_argument(
+        "--dump-config", action="store_true", help="print the resolved config as YAML and exit"
+    )
+    _add_version(parser)
+    return _run(_train, parser, argv)
+
+
+def _train(args: argparse.Namespace) -> int:
+    import json as _json
+    from pathlib import Path
+
+    import yaml
+
+    from model.config import TrainConfig, train_config
+    from model.errors import ModelError
+
+    overrides = _load_config_file(args.config) if args.config else None
+    run_cfg = Path(args.out) / "config.json" if args.out else None
+    if (
+        args.resume
+        and args.config is None
+        and args.preset is None
+        and run_cfg is not None
+        and run_cfg.exists()
+    ):
+        cfg = TrainConfig.model_validate(_json.loads(run_cfg.read_text()))  # the run's own config
+    else:
+        cfg = train_config(args.preset, overrides)
+    if args.dump_config:
+        print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="")
+        return 0
+    if not args.dataset or not args.out:
+        raise ModelError("lead-train needs a dataset folder and --out RUN (or --dump-config)")
+    from model.data import open_split
+    from model.train import train
+
+    source = open_split(args.dataset, cfg.data.split)
+    update, stop = _train_progress(cfg.optim.teacher_steps + cfg.optim.generator_steps)
+    try:
+        path = train(cfg, source, args.out, resume=args.resume, callback=update)
+    finally:
+        stop()
+    print(f"lead-train: {path}")
+    return 0
+
+
+def _train_progress(total: int):
+    """A rich bar with the phase and the latest losses; returns (callback, stop)."""
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    bar = Progress(
+        TextColumn("{task.fields[phase]:>9}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[losses]}"),
+        console=Console(stderr=True),
+    )
+    task = bar.add_task("train", total=total, phase="", losses="")
+    bar.start()
+
+    def update(p) -> None:
+        losses = " ".join(f"{k} {v:.4g}" for k, v in p.losses.items())
+        bar.update(task, completed=p.step, phase=p.phase, losses=losses)
+
+    return update, bar.stop
+
+
+def eval_main(argv: Sequence[str] | None = None) -> int:
+    """lead-eval CHECKPOINT DS [--json] [--out DIR] [--config FILE]"""
+    parser = _parser(
+        "lead-eval",
+        "Evaluate a trained LEAD model on a dataset split: the paper's metrics (AbsRel, SqRel,\n"
+        "RMSE, RMSE log, delta < 1.25^k) per region (all valid GT; outside the partial-depth\n"
+        "input) and range (<80 m, >80 m, all), the ablation rows STN / STN+PPG / STN+PPG+PDC,\n"
+        "the IP-Basic and MonoDepth2-P baselines, and the uncertainty's AUSE.",
+    )
+    parser.add_argument("checkpoint", help="RUN/model.pt (or a training checkpoint)")
+    parser.add_argument("dataset", help="dataset folder")
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="print the table as JSON {method: {region: {range: {metric: value}}}}",
+    )
+    parser.add_argument(
+        "--out", help="write results.md, results.json, sparsification.json and panels/ here"
+    )
+    parser.add_argument(
+        "--config", help="YAML file of evaluation settings (split, depth clamp, panels, ...)"
+    )
+    _add_version(parser)
+    return _run(_eval, parser, argv)
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from model.config import eval_config
+    from model.data import open_split
+    from model.evaluate import evaluate, table_json, to_markdown, write_outputs
+    from model.inference import load_checkpoint
+
+    cfg = eval_config(_load_config_file(args.config) if args.config else None)
+    model = load_checkpoint(args.checkpoint, device=cfg.device)
+    source = open_split(args.dataset, cfg.split)
+    update, stop = _eval_progress()
+    try:
+        result = evaluate(model, source, cfg, Path(args.out) if args.out else None, progress=update)
+    finally:
+        stop()
+    if args.out:
+        write_outputs(result, Path(args.out))
+    if args.json:
+        _print_json(table_json(result))
+    else:
+        print(to_markdown(result), end="")
+    return 0
+
+
+def _eval_progress():
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(
+        TextColumn("evaluating"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+    )
+    task = bar.add_task("eval", total=None)
+    bar.start()
+
+    def update(done: int, total: int) -> None:
+        bar.update(task, completed=done, total=total)
+
+    return update, bar.stop
+
+
+# --- lead-build-dataset (dataset/) -------------------------------------------------------------
+
+
+def build_dataset_main(argv: Sequence[str] | None = None) -> int:
+    """lead-build-dataset CAPTURE... --out DS [--kitti ROOT] [--workers N] [--executor local|ray]
+    [--config FILE] [--dump-config]"""
+    parser = _parser(
+        "lead-build-dataset",
+        "Build (or resume) a dataset folder (docs/dataset-format.md): every camera frame of the\n"
+        "captures' drives becomes a train sample (image, partial depth from the Tele-15,\n"
+        "neighbours t-1/t+1); the frames of the TLS stations that calibration.yaml accepted\n"
+        "become test samples with ground truth rendered from the aligned scan. --kitti ROOT\n"
+        "adds KITTI raw drives, resampled into MEMS-like partial depth. A rerun skips finished\n"
+        "samples; an interrupted build leaves no partial sample. Exit status: 0 when every\n"
+        "sample was built, 1 when some failed (listed), 2 on bad input.",
+    )
+    parser.add_argument("captures", nargs="*", metavar="CAPTURE", help="capture folders (rig.yaml)")
+    parser.add_argument("--out", help="dataset folder to create or resume")
+    parser.add_argument("--kitti", metavar="ROOT", help="KITTI raw-data root (<date>/<drive>/...)")
+    parser.add_argument("--workers", type=int, help="parallel workers (default: config, 1)")
+    parser.add_argument("--executor", choices=["local", "ray"], help="process pool or Ray")
+    parser.add_argument("--config", help="YAML file of build settings (see --dump-config)")
+    parser.add_argument(
+        "--dump-config", action="store_true", help="print the resolved config as YAML and exit"
+    )
+    _add_version(parser)
+    return _run(_build_dataset, parser, argv)
+
+
+def _build_dataset_config(args: argparse.Namespace):
+    import yaml
+    from pydantic import ValidationError
+
+    from dataset.build import BuildConfig, BuildError
+
+    data: dict = {}
+    if args.config:
+        from pathlib import Path
+
+        try:
+            data = yaml.safe_load(Path(args.config).read_text(encoding="utf-8")) or {}
+        except yaml.YAMLError as err:
+            raise BuildError(f"{args.config}: not valid YAML ({err})") from None
+        if not isinstance(data, dict):
+            raise BuildError(f"{args.config}: expected a mapping of settings")
+    for key in ("workers", "executor"):
+        if getattr(args, key) is not None:
+            data[key] = getattr(args, key)
+    try:
+        return BuildConfig.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        raise BuildError(f"{args.config or 'options'}: {where}: {first['msg']}") from None
+
+
+def _build_dataset(args: argparse.Namespace) -> int:
+    import yaml
+
+    from dataset.build import BuildError, build_dataset
+    from dataset.store import atomic_write
+
+    cfg = _build_dataset_config(args)
+    if args.dump_config:
+        print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="")
+        return 0
+    if not args.out:
+        raise BuildError("--out DS is required")
+    if not args.captures and not args.kitti:
+        raise BuildError("give capture folders and/or --kitti ROOT")
+    update, stop = _build_progress()
+    try:
+        summary = build_dataset(
+            args.out, captures=args.captures, kitti=args.kitti, cfg=cfg, progress=update
+        )
+    finally:
+        stop()
+    from pathlib import Path
+
+    text = yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+    atomic_write(Path(args.out) / "build-config.yaml", text.encode())
+    _build_summary(summary)
+    return 1 if summary.failed else 0
+
+
+def _build_progress():
+    """A rich bar on stderr (samples built, failures) when it is a terminal; else nothing."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = Console(stderr=True)
+    if not console.is_terminal:
+        return (lambda *a: None), (lambda: None)
+    bar = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[failed]} failed"),
+        TimeElapsedColumn(),
+        console=console,
+    )
+    task = bar.add_task("building", total=None, failed=0)
+    state = {"failed": 0}
+    bar.start()
+
+    def update(stage: str, done: int, total: int, result) -> None:
+        if result is not None and result.error is not None:
+            state["failed"] += 1
+        desc = "building" if stage == "build" else "manifest, splits, card"
+        bar.update(task, description=desc, completed=done, total=total, failed=state["failed"])
+
+    return update, bar.stop
+
+
+def _build_summary(summary) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    table = Table(title=f"dataset {summary.out}")
+    columns = ("planned", "built", "skipped (done)", "failed", "train", "val", "test", "samples/s")
+    for col in columns:
+        table.add_column(col, justify="right")
+    s = summary.splits
+    table.add_row(
+        str(summary.planned), str(summary.built), str(summary.skipped), str(summary.failed),
+        str(s.get("train", 0)), str(s.get("val", 0)), str(s.get("test", 0)),
+        f"{summary.samples_per_s:.2f}",
+    )  # fmt: skip
+    console.print(table)
+    for note in summary.notes:
+        console.print(f"note: {note}")
+    for sid, err in summary.failures[:20]:
+        console.print(f"failed: {sid}: {err}")
+    if len(summary.failures) > 20:
+        console.print(f"... and {len(summary.failures) - 20} more failures")
+    console.print(f"card: {summary.out / 'card.md'}")

@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The README demo: the whole chain on a simulated capture (nothing outside the clone is needed).
+set -euo pipefail
+cd "$(dirname "$0")"
+export PATH="$PWD/.venv/bin:$PATH"
+OUT=${DEMO_OUT:-demo_out}
+rm -rf "$OUT"; mkdir -p "$OUT"
+SEED=${DEMO_SEED:-7}
+
+step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
+
+step "1. Simulate a Tele-15 + camera + VZ-2000 capture (preset demo, seed $SEED)"
+lead-simulate "$OUT/capture" --preset demo --seed "$SEED"
+
+step "2. Inspect the Tele-15 recording (pcap and LVX)"
+lead-inspect "$OUT/capture/lidar/tele15.pcap"
+lead-inspect "$OUT/capture/lidar/tele15.lvx" --json > "$OUT/inspect.json"
+echo "LVX summary written to $OUT/inspect.json"
