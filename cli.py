@@ -14,47 +14,65 @@ from collections.abc import Callable, Sequence
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, as a shell reports it
 
 
 def _run(
     body: Callable[[argparse.Namespace], int | None], parser: argparse.ArgumentParser, argv
 ) -> int:
     """Parse, run, and turn the package's errors into a one-line message and exit code 2."""
+    import signal
+
     from rig.errors import LeadError
 
     args = parser.parse_args(argv)
+    # SIGTERM takes the Ctrl-C path, so writers remove their temporary files on the way out.
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         return int(body(args) or 0)
     except LeadError as err:
-        print(f"{parser.prog}: error: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _fail(parser, str(err))
     except FileNotFoundError as err:
-        print(f"{parser.prog}: error: no such file: {err.filename}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _fail(parser, f"no such file: {err.filename}")
     except IsADirectoryError as err:
-        print(
-            f"{parser.prog}: error: expected a file, got a directory: {err.filename}",
-            file=sys.stderr,
-        )
-        return EXIT_BAD_INPUT
+        return _fail(parser, f"expected a file, got a directory: {err.filename}")
     except PermissionError as err:
-        print(f"{parser.prog}: error: permission denied: {err.filename}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _fail(parser, f"permission denied: {err.filename}")
+    except BrokenPipeError:
+        # The reader went away (`lead-inspect --json | head`): not an error worth a traceback.
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except KeyboardInterrupt:
         print(f"{parser.prog}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def _fail(parser: argparse.ArgumentParser, message: str) -> int:
+    print(f"{parser.prog}: error: {message}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line usage error (exit 2) instead of the usage block."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def _print_json(obj) -> None:
     print(json.dumps(obj, indent=2, sort_keys=False))
 
 
-def _exit(code: int) -> None:
-    sys.exit(code)
-
-
 def _parser(prog: str, description: str) -> argparse.ArgumentParser:
-    return argparse.ArgumentParser(
+    return _Parser(
         prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter
     )
 
@@ -72,11 +90,6 @@ def _add_version(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
 
 
-def main_entry(main: Callable[[Sequence[str] | None], int]) -> Callable[[], None]:
-    """Wrap a `<name>_main(argv)` as a console-script entry point."""
-    return lambda: _exit(main(None))
-
-
 # --- lead-record ---------------------------------------------------------------------------------
 
 
@@ -91,13 +104,15 @@ def _record_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("out", help="output file, .lvx or .pcap")
     who = p.add_mutually_exclusive_group()
-    who.add_argument("--lidar-ip", help="the LiDAR's IPv4 address")
+    who.add_argument("--lidar-ip", type=_ipv4, help="the LiDAR's IPv4 address")
     who.add_argument("--discover", action="store_true", help="wait for the LiDAR's broadcast")
-    p.add_argument("--host-ip", help="this host's address on the LiDAR's network (default: found)")
-    p.add_argument("--data-port", type=int, default=56001, help="host data/IMU port (0: any)")
-    p.add_argument("--cmd-port", type=int, default=55501, help="host command port (0: any)")
-    p.add_argument("--lidar-port", type=int, default=65000, help="the LiDAR's command port")
-    p.add_argument("--broadcast-port", type=int, default=55000, help="port for --discover")
+    p.add_argument(
+        "--host-ip", type=_ipv4, help="this host's address on the LiDAR's network (default: found)"
+    )
+    p.add_argument("--data-port", type=_udp_port, default=56001, help="host data/IMU port (0: any)")
+    p.add_argument("--cmd-port", type=_udp_port, default=55501, help="host command port (0: any)")
+    p.add_argument("--lidar-port", type=_udp_port, default=65000, help="the LiDAR's command port")
+    p.add_argument("--broadcast-port", type=_udp_port, default=55000, help="port for --discover")
     p.add_argument("--discover-timeout", type=float, default=3.0, metavar="S")
     p.add_argument(
         "--timeout", type=float, default=0.5, metavar="S", help="wait per try for an ACK (3 tries)"
@@ -269,10 +284,31 @@ def record_main(argv: Sequence[str] | None = None) -> int:
 # --- lead-inspect / lead-convert (recorded Livox files) ------------------------------------------
 
 
+def _udp_port(text: str) -> int:
+    """argparse type: a UDP port number 0 to 65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 0xFFFF:
+        raise argparse.ArgumentTypeError(f"expected a UDP port 0 to 65535, got {text!r}")
+    return port
+
+
+def _ipv4(text: str) -> str:
+    """argparse type: a dotted IPv4 address."""
+    import ipaddress
+
+    try:
+        return str(ipaddress.IPv4Address(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an IPv4 address, got {text!r}") from None
+
+
 def _recording_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--port",
-        type=int,
+        type=_udp_port,
         default=None,
         metavar="N",
         help="pcap only: UDP destination port of the Livox data (the SDK's data port is 56001); "
@@ -353,8 +389,10 @@ def _print_inspect_table(s: dict) -> None:
         ("duration s", fmt(s["duration_s"])),
         ("point rate Hz", fmt(s["point_rate_hz"])),
         ("packet spacing ns", fmt(s["packet_spacing_ns"])),
+        ("time jumps back", fmt(s["time_jumps_back"])),
         ("mean xyz m", fmt(s["mean_xyz"])),
         ("range m", fmt(s["range_m"])),
+        ("extent m", fmt(s["extent_m"])),
         ("fov deg", fmt(s["fov_deg"])),
         ("status", fmt(s["status"])),
         ("first IMU", fmt(s["imu_first"])),
@@ -466,6 +504,8 @@ def intrinsics_main(argv: Sequence[str] | None = None) -> int:
             raise CameraError(f"--board: expected COLS ROWS SQUARE_M MARKER_M, got {err}") from err
         spec = CharucoBoardSpec(*size, dictionary=args.dictionary, legacy=args.legacy)
         if args.print_board:
+            if not args.print_board.lower().endswith(".png"):
+                raise CameraError(f"--print-board writes a PNG, got {args.print_board!r}")
             _intrinsics_write_png(args.print_board, board_image(spec, args.px_per_square))
             print(f"{parser.prog}: wrote the board to {args.print_board}", file=sys.stderr)
             return 0
@@ -1005,9 +1045,10 @@ def _build_summary(summary) -> None:
     )  # fmt: skip
     console.print(table)
     for note in summary.notes:
-        console.print(f"note: {note}")
+        console.print(f"note: {note}", soft_wrap=True, markup=False)
     for sid, err in summary.failures[:20]:
-        console.print(f"failed: {sid}: {err}")
+        console.print(f"failed: {sid}: {err}", soft_wrap=True, markup=False)
     if len(summary.failures) > 20:
         console.print(f"... and {len(summary.failures) - 20} more failures")
-    console.print(f"card: {summary.out / 'card.md'}")
+    # Paths are printed unwrapped so they can be copied (and grepped) whole.
+    console.print(f"card: {summary.out / 'card.md'}", soft_wrap=True, markup=False)

@@ -344,6 +344,9 @@ def convert_recording(
     targets = (".pcap", ".lvx", *EXPORTERS)
     if suffix not in targets:
         raise FormatError(f"expected an output ending in {', '.join(targets)}, got {output.name!r}")
+    if output.exists() and output.resolve() == Path(source).resolve():
+        # The output replaces its target only at the end, but it would still replace the input.
+        raise FormatError(f"the output {output} is the input file; give another name")
     with open_recording(source, port=port, strict=strict) as rec:
         result = ConvertResult(output, suffix.lstrip("."))
         if suffix in EXPORTERS:

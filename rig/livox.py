@@ -362,8 +362,10 @@ def gps_stamp_valid(raw: np.ndarray) -> np.ndarray:
     day = ((raw >> 16) & 0xFF).astype(np.int64)
     hour = ((raw >> 24) & 0xFF).astype(np.int64)
     us = (raw >> 32).astype(np.int64)
+    year = (raw & 0xFF).astype(np.int64) + 2000
     month_ok = (month >= 1) & (month <= 12)
-    dim = _DAYS_IN_MONTH[np.where(month_ok, month, 0)]
+    leap = (year % 4 == 0) & ((year % 100 != 0) | (year % 400 == 0))
+    dim = _DAYS_IN_MONTH[np.where(month_ok, month, 0)] - ((month == 2) & ~leap)
     return month_ok & (day >= 1) & (day <= dim) & (hour < 24) & (us < 3_600_000_000)
 
 
@@ -420,14 +422,14 @@ def stamps_to_ns(raw: np.ndarray, timestamp_type: np.ndarray) -> np.ndarray:
 # --- decoding ------------------------------------------------------------------------------------
 
 
-def _rows(raw: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
+def gather_rows(raw: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
     """Copy `width` bytes starting at each offset into an (n, width) uint8 array."""
     if len(offsets) == 0:
         return np.zeros((0, width), np.uint8)
-    return _window(raw, width)[offsets].view(np.uint8).reshape(len(offsets), width)
+    return byte_window(raw, width)[offsets].view(np.uint8).reshape(len(offsets), width)
 
 
-def _window(raw: np.ndarray, width: int) -> np.ndarray:
+def byte_window(raw: np.ndarray, width: int) -> np.ndarray:
     """A sliding window of `width`-byte void items over `raw`: indexing it with offsets copies each
     datagram as one memcpy (a byte-wise fancy index would build an n x width index array)."""
     return np.ndarray(
@@ -475,7 +477,7 @@ def decode_datagrams(
     ok = lengths >= HEADER_SIZE
     reasons = [("truncated", ~ok)]
     hdr = np.zeros(len(offsets), HEADER_DTYPE)
-    hdr[ok] = _rows(raw, offsets[ok], HEADER_SIZE).view(HEADER_DTYPE).reshape(-1)
+    hdr[ok] = gather_rows(raw, offsets[ok], HEADER_SIZE).view(HEADER_DTYPE).reshape(-1)
     version_bad = ok & (hdr["version"] != PROTOCOL_VERSION)
     type_bad = ok & ~version_bad & (PAYLOAD_SIZE_BY_TYPE[hdr["data_type"]] == 0)
     length_bad = ok & ~version_bad & ~type_bad & (PAYLOAD_SIZE_BY_TYPE[hdr["data_type"]] != lengths)
@@ -528,7 +530,7 @@ def decode_datagrams(
     for dt in np.unique(packets["data_type"]):
         info = DATA_TYPES[int(dt)]
         sel = np.flatnonzero(packets["data_type"] == dt)
-        rows = _window(raw, info.payload_size)[offsets[sel]]
+        rows = byte_window(raw, info.payload_size)[offsets[sel]]
         stamps = packets["timestamp_ns"][sel]
         if info.data_type == DataType.IMU:
             s = rows.view(packet_dtype(info)).reshape(-1)["samples"][:, 0]

@@ -223,7 +223,7 @@ class LvxWriter:
             raise PacketError(
                 f"datagram {k} of {int(lengths[k])} bytes is shorter than the 18-byte Livox header"
             )
-        from rig.pcap import gather_rows
+        from rig.livox import gather_rows
 
         hdr = gather_rows(raw, offsets, HEADER_SIZE).view(HEADER_DTYPE).reshape(-1)
         expected = PAYLOAD_SIZE_BY_TYPE[hdr["data_type"]]
@@ -263,7 +263,8 @@ class LvxWriter:
 
 def _packages(raw: np.ndarray, offsets: np.ndarray, lengths: np.ndarray, devices) -> bytes:
     """device_index byte + datagram, for each datagram, as one bytes object."""
-    from rig.pcap import gather_rows, scatter_rows
+    from rig.livox import gather_rows
+    from rig.pcap import scatter_rows
 
     n = len(offsets)
     sizes = lengths + 1
@@ -690,7 +691,7 @@ def decode_v10(
     Checked like datagrams: protocol version 5, a point data type, a valid timestamp type. Points
     with (0, 0, 0) or a non-finite coordinate are flagged invalid. tag and return_index are 0.
     """
-    from rig.pcap import gather_rows
+    from rig.livox import gather_rows
 
     raw = np.asarray(buf).reshape(-1).view(np.uint8)
     offsets = np.asarray(offsets, np.int64)

@@ -29,7 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from rig.errors import FormatError, PacketError
-from rig.livox import PAYLOAD_SIZE_BY_TYPE, PacketBatch, decode_datagrams
+from rig.livox import (
+    PAYLOAD_SIZE_BY_TYPE,
+    PacketBatch,
+    byte_window,
+    decode_datagrams,
+    gather_rows,
+)
 from rig.recording import OutputFile
 
 LIVOX_DATA_PORT = 56001
@@ -323,26 +329,12 @@ def datagram_buffer(
     return np.frombuffer(b"".join(parts), np.uint8), offsets, lengths
 
 
-def _void_window(raw: np.ndarray, width: int) -> np.ndarray:
-    """Overlapping `width`-byte items starting at every byte of `raw` (a view, no copy)."""
-    return np.ndarray(
-        shape=(raw.size - width + 1,), dtype=np.dtype((np.void, width)), buffer=raw, strides=(1,)
-    )
-
-
-def gather_rows(raw: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
-    """Copy `width` bytes at each offset into an (n, width) uint8 array, one memcpy a row."""
-    if not len(offsets):
-        return np.zeros((0, width), np.uint8)
-    return _void_window(raw, width)[offsets].view(np.uint8).reshape(len(offsets), width)
-
-
 def scatter_rows(out: np.ndarray, starts: np.ndarray, rows: np.ndarray) -> None:
     """Write rows (n, width) uint8 into `out` at the given byte offsets."""
     if not len(starts):
         return
     width = rows.shape[1]
-    _void_window(out, width)[starts] = (
+    byte_window(out, width)[starts] = (
         np.ascontiguousarray(rows).view(np.dtype((np.void, width))).reshape(-1)
     )
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.errors import FormatError
+from rig.errors import FormatError, RigError
 from rig.livox import (
     DATA_TYPES,
     PACKET_RECORD,
@@ -39,6 +39,11 @@ DEFAULT_FRAME_NS = 50_000_000  # LVX frame length, and the window `Recording.fra
 # --- writing -------------------------------------------------------------------------------------
 
 
+class OutputError(RigError, OSError):
+    """An output file that cannot be created (missing folder, a file where a folder should be,
+    no permission). Also an OSError, for callers that catch those."""
+
+
 class OutputFile:
     """A file written under a temporary name in the target's folder and renamed at the end.
 
@@ -50,7 +55,11 @@ class OutputFile:
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
         self.temp_path = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        self.file = open(self.temp_path, "wb")  # noqa: SIM115 - closed in commit/discard
+        try:
+            self.file = open(self.temp_path, "wb")  # noqa: SIM115 - closed in commit/discard
+        except OSError as err:
+            # Name the path the caller asked for, not the temporary name.
+            raise OutputError(f"cannot write {self.path}: {err.strerror}") from err
         self.done = False
 
     def commit(self) -> None:
@@ -250,9 +259,11 @@ def frame_starts(
 
 # --- sweeps --------------------------------------------------------------------------------------
 
-# A stamp this far behind the latest one is a clock reset (PPS wrap-around, sensor reboot): the
-# sweep grid restarts there rather than calling everything after it late.
-CLOCK_RESET_NS = 1_000_000_000
+# A stamp this far behind the latest one is a clock reset (sensor reboot, or the PPS wrap-around of
+# timestamp type 4, which jumps back by one PPS period, 0.9 to 1.1 s, less a packet spacing): the
+# sweep grid restarts there rather than calling everything after it late. Well below 0.9 s, well
+# above the few ms by which IMU and point stamps interleave.
+CLOCK_RESET_NS = 500_000_000
 
 
 class _SweepCutter:
@@ -559,6 +570,7 @@ class Summary:
         self.points = 0
         self.xyz_sum = np.zeros(3, np.float64)
         self.r2 = [math.inf, -math.inf]
+        self.extent = [[math.inf, -math.inf] for _ in range(3)]  # x, y, z of the real returns
         self.az_ratio = [math.inf, -math.inf]  # y/x, valid while every x > 0
         self.az_deg = [math.inf, -math.inf]  # exact atan2, for chunks with some x <= 0
         self.el_ratio = [math.inf, -math.inf]  # z / hypot(x, y)
@@ -616,11 +628,15 @@ class Summary:
         # needs `valid`), and NaN (0 / 0) to the ratios, which fmin / fmax skip. Selecting the valid
         # rows first would copy every chunk.
         x, y, z = pts.xyz.T
-        self.xyz_sum += [float(np.add.reduce(c)) for c in (x, y, z)]  # float32 pairwise sums
+        # float64 sums: float32 ones would make the mean depend on how the file is chunked.
+        self.xyz_sum += [float(np.add.reduce(c, dtype=np.float64)) for c in (x, y, z)]
         rho2 = x * x
         rho2 += y * y
         r2 = rho2 + z * z
         _extend(self.r2, float(np.min(r2, where=valid, initial=math.inf)), float(r2.max()))
+        for extent, c in zip(self.extent, (x, y, z)):
+            lo = float(np.min(c, where=valid, initial=math.inf))
+            _extend(extent, lo, float(np.max(c, where=valid, initial=-math.inf)))
         with np.errstate(divide="ignore", invalid="ignore"):
             el = z / np.sqrt(rho2)
             _extend(self.el_ratio, float(np.fmin.reduce(el)), float(np.fmax.reduce(el)))
@@ -636,7 +652,11 @@ class Summary:
         dt = self.data_types
         point_packets = int(dt.sum() - dt[6])
         first = self.first_packet
-        duration_ns = self.last_stamp - self.first_stamp if self.first_stamp is not None else 0
+        # A jump back (PPS wrap-around of timestamp type 4, a clock reset) is no packet spacing:
+        # the duration is the sum of the forward steps, last - first for a monotonic clock.
+        forward = {v: c for v, c in self.spacing.items() if v >= 0}
+        jumps_back = sum(c for v, c in self.spacing.items() if v < 0)
+        duration_ns = sum(v * c for v, c in forward.items())
         stats = rec.stats
         out = {
             "path": str(rec.path),
@@ -661,9 +681,11 @@ class Summary:
                 if duration_ns > 0
                 else None
             ),
-            "packet_spacing_ns": _spacing(self.spacing),
+            "packet_spacing_ns": _spacing(forward),
+            "time_jumps_back": jumps_back,
             "mean_xyz": (self.xyz_sum / self.points).tolist() if self.points else None,
             "range_m": [math.sqrt(v) for v in self.r2] if self.points else None,
+            "extent_m": dict(zip("xyz", self.extent, strict=True)) if self.points else None,
             "fov_deg": self._fov() if self.points else None,
             "status": None,
             "imu_first": None,

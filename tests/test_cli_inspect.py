@@ -56,8 +56,9 @@ def check_real_oracles(s: dict) -> None:
     assert s["duration_s"] == pytest.approx(0.369, abs=5e-4)
     assert s["point_rate_hz"] == pytest.approx(240_000, rel=0.01)
     assert s["range_m"][0] >= 15.77 and s["range_m"][1] < 29.0
-    # mean x lies within the x extent 15.774 .. 28.863 m of the real returns
-    assert 15.774 < s["mean_xyz"][0] < 28.863
+    assert [round(v, 3) for v in s["extent_m"]["x"]] == [15.774, 28.863]
+    assert s["extent_m"]["x"][0] < s["mean_xyz"][0] < s["extent_m"]["x"][1]
+    assert s["time_jumps_back"] == 0
     assert [round(v, 2) for v in s["fov_deg"]["azimuth"]] == [-7.28, 7.27]
     assert [round(v, 2) for v in s["fov_deg"]["elevation"]] == [-8.07, 8.08]
     assert s["imu_first"]["timestamp_ns"] == 1726588075301351415
@@ -183,3 +184,41 @@ def test_convert_bad_input(capsys, tmp_path):
     assert "bad {'version': 1}" in capsys.readouterr().err
     assert cli.convert_main([str(tmp_path / "missing.lvx"), str(tmp_path / "o2.pcap")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_convert_never_replaces_its_input_nor_names_a_temporary_file(capsys, tmp_path):
+    stream = tele15_stream(20)
+    src = write(
+        tmp_path,
+        "in.pcap",
+        pcap_file([(int(t), udp_frame(p)) for t, p in zip(stream.stamps_ns, stream.payloads)]),
+    )
+    before = src.read_bytes()
+    assert cli.convert_main([str(src), str(src)]) == 2
+    assert "is the input file" in capsys.readouterr().err
+    assert src.read_bytes() == before
+    (tmp_path / "afile").write_bytes(b"")
+    for out in (tmp_path / "nodir" / "o.lvx", tmp_path / "afile" / "o.ply"):
+        assert cli.convert_main([str(src), str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"cannot write {out}" in err and ".tmp" not in err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["lead-inspect", "x.pcap", "--port", "70000"],
+        ["lead-convert", "x.pcap", "y.lvx", "--port", "-1"],
+        ["lead-record", "x.lvx", "--lidar-ip", "10.0.0.1.5"],
+        ["lead-record", "x.lvx", "--no-control", "--data-port", "65536"],
+    ],
+)
+def test_addresses_and_ports_are_checked_by_the_parser(capsys, argv):
+    main = {"lead-inspect": cli.inspect_main, "lead-convert": cli.convert_main,
+            "lead-record": cli.record_main}[argv[0]]  # fmt: skip
+    with pytest.raises(SystemExit) as exit_:
+        main(argv[1:])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "expected an IPv4 address" in err or "expected a UDP port 0 to 65535" in err
+    assert "Traceback" not in err

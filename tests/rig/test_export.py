@@ -16,6 +16,7 @@ from rig.export import CSV_COLUMNS, convert_recording, read_ply, write_csv, writ
 from rig.livox import LidarPoints, decode_datagrams
 from rig.lvx import LvxReader
 from rig.pcap import PcapReader
+from rig.recording import OutputError
 from tests.conftest import (
     PTP_T0,
     REAL_CAPTURE,
@@ -202,3 +203,25 @@ def test_convert_bad_input_leaves_nothing(tmp_path):
     assert result.datagrams == 2 and result.bad == {"package": 1}
     with pytest.raises(FormatError, match=r"expected an output ending in .pcap, .lvx, .ply"):
         convert_recording(src, tmp_path / "o.txt")
+
+
+def test_convert_refuses_to_overwrite_its_input(tmp_path):
+    src = write(tmp_path, "in.pcap", stream_pcap())
+    before = src.read_bytes()
+    with pytest.raises(FormatError, match="is the input file"):
+        convert_recording(src, tmp_path / "." / "in.pcap")
+    assert src.read_bytes() == before
+
+
+def test_output_in_a_missing_or_file_folder_is_a_typed_error(tmp_path):
+    src = write(tmp_path, "in.pcap", stream_pcap())
+    (tmp_path / "afile").write_bytes(b"")
+    for out in (tmp_path / "nodir" / "x.lvx", tmp_path / "afile" / "x.csv"):
+        with pytest.raises(OutputError, match=f"cannot write {out}"):
+            convert_recording(src, out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "in.pcap"]
+
+
+def stream_pcap() -> bytes:
+    stream = tele15_stream(30)
+    return pcap_file([(int(t), udp_frame(p)) for t, p in zip(stream.stamps_ns, stream.payloads)])

@@ -169,6 +169,16 @@ def test_gps_stamps_become_unix_ns():
     assert livox.utc_to_ns(2024, 9, 17, 15, 2_875_299_964) == expect[0]
 
 
+def test_gps_stamps_know_leap_years():
+    ok = [gps_stamp(2024, 2, 29, 0, 0), gps_stamp(2000, 2, 29, 0, 0), gps_stamp(2023, 2, 28, 0, 0)]
+    bad = [gps_stamp(2023, 2, 29, 0, 0), gps_stamp(2100, 2, 29, 0, 0), gps_stamp(2023, 4, 31, 0, 0)]
+    valid = livox.gps_stamp_valid(np.array(ok + bad, np.uint64))
+    assert valid.tolist() == [True] * 3 + [False] * 3
+    pk = make_packets(2, 1, raw_stamps=np.array(bad[:1], np.uint64), timestamp_type=3)
+    with pytest.raises(PacketError, match="timestamp type 3 with stamp"):
+        decode_rows(pk.rows)
+
+
 def test_timestamp_types_0_1_4_are_ns():
     raw = np.array([342_307_696_760, 10, 999_999_999], np.uint64)
     for tt in (0, 1, 4):

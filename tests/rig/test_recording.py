@@ -233,3 +233,34 @@ def test_real_capture_sweeps_and_frames():
     assert sum(len(s.imu) for s in sweeps) == 74
     frames = list(rec.frames())
     assert sum(len(f.batch.packets) for f in frames) == 1000 and len(frames) == 8
+
+
+def test_sweeps_and_summary_follow_pps_wrap_around(tmp_path):
+    # Timestamp type 4 counts ns since the last PPS edge: the stamps fall back by ~1 s every
+    # second. Nothing may be dropped as late, and the summary's duration is the forward time.
+    n = 3000  # 1.2 s of point packets, so the clock wraps once
+    true_ns = 700_000_000 + np.arange(n, dtype=np.int64) * 399_360
+    pk = make_packets(
+        2, n, raw_stamps=(true_ns % 1_000_000_000).astype(np.uint64), timestamp_type=4
+    )
+    path = write(tmp_path, "pps.pcap", pcap_of(pk.payloads(), PTP_T0 + true_ns))
+    with open_recording(path) as rec:
+        sweeps = list(rec.sweeps(100_000_000))
+        assert (rec.stats.late_points, sum(len(s.points) for s in sweeps)) == (0, n * 96)
+        s = summarize(rec)
+    assert s["time_jumps_back"] == 1
+    assert s["packet_spacing_ns"]["min"] == s["packet_spacing_ns"]["max"] == 399_360
+    wrapped = int(true_ns[-1] - true_ns[0]) - 399_360  # the step across the wrap is not counted
+    assert s["duration_s"] == wrapped / 1e9
+
+
+def test_summary_extents_and_mean_do_not_depend_on_chunking(tmp_path):
+    stream = tele15_stream(300, seed=3)
+    path = write(tmp_path, "s.pcap", pcap_of(stream.payloads, stream.stamps_ns))
+    whole = summarize(open_recording(path))
+    small = summarize(Recording(path, PcapReader(path, block_size=20_000), "pcap"))
+    assert whole["mean_xyz"] == small["mean_xyz"]
+    pts = all_points(open_recording(path))
+    xyz = pts.xyz[pts.valid]
+    for i, axis in enumerate("xyz"):
+        assert whole["extent_m"][axis] == [float(xyz[:, i].min()), float(xyz[:, i].max())]
