@@ -1,0 +1,205 @@
+"""Strict training and evaluation configs (pydantic v2; unknown keys are errors at every level)
+and the named presets.
+
+`paper` follows the paper where it states a setting (ResNet-18 or 50, five propagation stages,
+five samples per stage, discriminator scale/size ranges 0.8-1.2 and 0.5-1.8, an SSIM-heavier
+pseudo-depth loss) and Monodepth2's defaults where the paper builds on it without restating
+them (640x192, batch 12, Adam 1e-4 with a x0.1 step at 3/4 of training, scales 0-3, SSIM 0.85,
+smoothness 1e-3; reference notes Part B §1.2). Values the paper leaves open are marked
+"not stated" where they are set.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from model.errors import ModelError
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ModelConfig(_Strict):
+    encoder_layers: Literal[18, 50] = 18  # depth of the teacher / generator ResNet
+    encoder_width: int = Field(64, ge=4)  # conv1 channels (64 = the standard ResNet)
+    stem_channels: int = Field(16, ge=1)  # RGB and depth feature extractors, each (§3.2)
+    decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)  # Monodepth2
+    pose_layers: Literal[18, 50] = 18
+    pose_width: int = Field(64, ge=4)
+    # Factor on the pose network's translation output (Monodepth2: 0.01, for scale-free depth;
+    # ours is metric, see model.pose).
+    pose_translation_scale: float = Field(0.1, gt=0)
+    scales: tuple[int, ...] = (0, 1, 2, 3)  # multi-scale outputs (paper Eq. L_pe sums over s)
+    min_depth: float = Field(0.1, gt=0)  # metres, the sigmoid output's range
+    max_depth: float = Field(100.0, gt=0)
+    # The depth the untrained network outputs everywhere (not stated; Monodepth2's sigmoid starts
+    # at 2 x min_depth, which suits scale-free training but not a metric teacher).
+    init_depth: float | None = Field(20.0, gt=0)
+    dropout: float = Field(0.2, ge=0, lt=1)  # generator input-feature dropout (not stated)
+    n_stages: int = Field(5, ge=1)  # PPG propagation stages (§3.3: five)
+    n_samples: int = Field(
+        5, ge=1
+    )  # PDC samples per stage (§3.4: "we run the generator for 5 times")
+    pdc_lambda: float = Field(1.0, ge=0)  # PDC weight of the partial depth (Eq. 4; not stated)
+    mix_support: Literal["overlap", "crop"] = "overlap"  # median support in Eq. (1), see model.ppg
+    disc_width: int = Field(32, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> ModelConfig:
+        if self.max_depth <= self.min_depth:
+            raise ValueError(
+                f"max_depth ({self.max_depth}) must exceed min_depth ({self.min_depth})"
+            )
+        if (
+            not self.scales
+            or 0 not in self.scales
+            or any(s not in (0, 1, 2, 3) for s in self.scales)
+        ):
+            raise ValueError(f"scales must include 0 and lie in 0..3, got {self.scales}")
+        return self
+
+
+class DataConfig(_Strict):
+    height: int = Field(192, ge=64)  # network input size (images are resized, K scaled)
+    width: int = Field(640, ge=64)
+    batch_size: int = Field(12, ge=1)  # per process
+    num_workers: int = Field(0, ge=0)
+    augment: bool = True  # Monodepth2: colour jitter and horizontal flip, p = 0.5 each
+    split: str = "train"
+
+
+class LossConfig(_Strict):
+    ssim_weight: float = Field(0.85, ge=0, le=1)  # alpha in F (Monodepth2)
+    automask: bool = True
+    # Global step from which auto-masking is applied. From scratch (no ImageNet weights here),
+    # auto-masking from step 0 masks every pixel whose warp is still worse than no warp at all,
+    # which is most of the image, and the teacher never learns their depth; Monodepth2 starts
+    # from pretrained encoders and needs no warm-up. Not stated in either paper.
+    automask_after: int = Field(0, ge=0)
+    w_pe: float = 1.0  # teacher: photometric
+    w_part: float = 1.0  # teacher: partial depth (not stated)
+    w_smooth: float = 1e-3  # teacher: edge-aware smoothness, divided by 2^s (Monodepth2)
+    w_peg: float = 1.0  # generator: photometric with the scaled pose (not stated)
+    w_pseudo: float = 1.0  # generator: pseudo depth (not stated)
+    pseudo_ssim_weight: float = Field(0.95, ge=0, le=1)  # "the weight of SSIM term is larger"
+    w_gan: float = 0.05  # generator: adversarial (not stated)
+    disc_depth_scale: tuple[float, float] = (0.8, 1.2)  # §3.3, S ~ U[0.8, 1.2]
+    disc_size_scale: tuple[float, float] = (0.5, 1.8)  # §3.3, S_size ~ U[0.5, 1.8]
+
+
+class OptimConfig(_Strict):
+    lr: float = Field(1e-4, gt=0)  # Adam, teacher + pose and generator
+    disc_lr: float = Field(1e-4, gt=0)
+    teacher_steps: int = Field(28_000, ge=0)
+    generator_steps: int = Field(14_000, ge=0)
+    lr_decay_at: float = Field(0.75, gt=0, le=1)  # fraction of a phase (Monodepth2: epoch 15 of 20)
+    lr_decay: float = Field(0.1, gt=0, le=1)
+
+
+class TrainConfig(_Strict):
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: CUDA when present, else CPU
+    amp: bool = True  # mixed precision, on CUDA only
+    threads: int | None = None  # torch CPU threads (None: torch's default)
+    checkpoint_every: int = Field(500, ge=1)  # steps
+    keep_checkpoints: int = Field(2, ge=1)
+    log_every: int = Field(10, ge=1)
+    model: ModelConfig = ModelConfig()
+    data: DataConfig = DataConfig()
+    loss: LossConfig = LossConfig()
+    optim: OptimConfig = OptimConfig()
+
+
+class EvalConfig(_Strict):
+    split: str = "test"
+    min_depth: float = Field(1e-3, gt=0)  # valid GT and the prediction clamp, metres
+    max_depth: float = Field(1000.0, gt=0)  # prediction clamp (no 80 m cap: LEAD sees > 80 m)
+    n_panels: int = Field(4, ge=0)
+    ause_steps: int = Field(20, ge=2)
+    ause_max_pixels: int = Field(200_000, ge=100)  # per image and region (a fixed random subset)
+    max_samples: int | None = Field(None, ge=1)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Seconds-to-minutes smoke run (the README demo and the tests).
+    "tiny": {
+        "checkpoint_every": 50,
+        "log_every": 5,
+        "model": {
+            "encoder_width": 16,
+            "stem_channels": 8,
+            "decoder_channels": (8, 8, 16, 16, 32),
+            "pose_width": 16,
+            "max_depth": 120.0,
+            "dropout": 0.2,
+        },
+        "data": {"height": 64, "width": 96, "batch_size": 4},
+        "loss": {"automask_after": 150},
+        "optim": {"lr": 5e-4, "disc_lr": 2e-4, "teacher_steps": 150, "generator_steps": 60},
+    },
+    # A run that fits a 2-core CPU in under an hour.
+    "cpu": {
+        "checkpoint_every": 200,
+        "model": {
+            "encoder_width": 32,
+            "stem_channels": 8,
+            "decoder_channels": (8, 16, 32, 64, 128),
+            "pose_width": 16,
+            "max_depth": 250.0,
+        },
+        "data": {"height": 96, "width": 160, "batch_size": 6},
+        "loss": {"automask_after": 1000},
+        "optim": {"lr": 3e-4, "disc_lr": 1e-4, "teacher_steps": 1500, "generator_steps": 500},
+    },
+    # The paper's setting for a GPU.
+    "paper": {
+        "checkpoint_every": 1000,
+        "model": {
+            "encoder_layers": 18,
+            "encoder_width": 64,
+            "pose_layers": 18,
+            "pose_width": 64,
+            # LEAD's LiDAR "effective range is from 3 meters to 200 meters" (§4.1) and its test
+            # set scores > 80 m, so the output range exceeds Monodepth2's 100 m.
+            "max_depth": 250.0,
+        },
+        "data": {"height": 192, "width": 640, "batch_size": 12, "num_workers": 4},
+        "loss": {"automask_after": 5_000},
+        # 20 epochs of LEAD's 16,792 training pairs at batch 12 ~ 28,000 steps (Monodepth2's 20
+        # epochs); the generator phase length is not stated: half of that.
+        "optim": {"lr": 1e-4, "teacher_steps": 28_000, "generator_steps": 14_000},
+    },
+}
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def train_config(preset: str | None = None, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """The defaults, then a preset, then `overrides` (a nested dict, e.g. from a YAML file)."""
+    data: dict[str, Any] = {}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ModelError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        data = _merge(data, PRESETS[preset])
+    if overrides:
+        data = _merge(data, overrides)
+    try:
+        return TrainConfig.model_validate(data)
+    except ValueError as err:
+        raise ModelError(f"invalid training config: {err}") from err
+
+
+def eval_config(overrides: dict[str, Any] | None = None) -> EvalConfig:
+    try:
+        return EvalConfig.model_validate(overrides or {})
+    except ValueError as err:
+        raise ModelError(f"invalid evaluation config: {err}") from err

@@ -1,0 +1,353 @@
+"""Evaluation: the paper's table on a dataset split, with the ablation rows, the baselines, the
+uncertainty quality and figure panels.
+
+Rows (`METHODS`, each with its scale correction "SC", stated in every table):
+- "STN" (P): the teacher's depth propagated over the five stages by Eq. (1) alone, no generator
+  (the paper's ablation: "STN is the normal propagation without distribution generation");
+- "STN+PPG" (P): the generator's five dropout samples per stage, averaged ("adds the
+  distribution generation");
+- "STN+PPG+PDC" (P): the samples composed per pixel by Eq. (4): the full model;
+- "IP-Basic" (none): IP-Basic + global nearest fill on the partial depth alone;
+- "MonoDepth2-P" (P): the teacher's depth scaled by the partial depth (the paper's Tab. 1 row);
+- "Teacher-M" (M) and "Teacher-F" (F): the teacher with ground-truth median scaling, the
+  oracle rows of Tab. 1, for reference.
+With several KITTI resampling modes in the split (the manifest's "resampling"), the full model is
+also scored per mode, as "STN+PPG+PDC [mode]" (Tab. 4).
+Metrics and their protocol: `model.metrics`. Predictions are resized to the ground truth's size.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from model import metrics as M
+from model.baselines import ip_basic_extend
+from model.config import EvalConfig
+from model.data import SampleSource, resize_sparse_depth
+from model.errors import ModelError
+
+# name -> (prediction source, scale mode)
+METHODS: dict[str, tuple[str, str]] = {
+    "STN": ("stn", "P"),
+    "STN+PPG": ("mean", "P"),
+    "STN+PPG+PDC": ("pdc", "P"),
+    "IP-Basic": ("ip_basic", "none"),
+    "MonoDepth2-P": ("teacher", "P"),
+    "Teacher-M": ("teacher", "M"),
+    "Teacher-F": ("teacher", "F"),
+}
+UNCERTAIN = ("STN+PPG", "STN+PPG+PDC")  # rows with an uncertainty map (the samples' std)
+AUSE_METRICS = ("rmse", "abs_rel", "a1")
+FULL = "STN+PPG+PDC"
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """table: {method: {region: {range bin: {metric: value, "n_images": k}}}}, where bin "all" of
+    the uncertain rows also holds "ause_<metric>"; scale_modes: {method: SC};
+    sparsification: {method: {region: {metric: {"fractions", "curve", "oracle", "ause"}}}} (mean
+    curves over images); panels: written PNG paths."""
+
+    table: dict
+    scale_modes: dict[str, str]
+    sparsification: dict
+    n_images: int
+    resampling_modes: list[str]
+    panels: list[Path]
+
+
+def _resize_to(x: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    return (
+        x if x.shape == size else cv2.resize(x, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+    )
+
+
+def evaluate(
+    model,
+    source: SampleSource,
+    cfg: EvalConfig,
+    out_dir: Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> EvalResult:
+    """Score `model` (a `model.inference.LoadedModel`) on every sample of `source` with ground
+    truth. Writes panels for the first cfg.n_panels samples into out_dir/panels when out_dir."""
+    from model.inference import predict_network, to_network
+
+    n = len(source) if cfg.max_samples is None else min(len(source), cfg.max_samples)
+    scores: dict[str, list] = {k: [] for k in METHODS}
+    curves: dict[str, dict[str, dict[str, list]]] = {
+        k: {r: {m: [] for m in AUSE_METRICS} for r in M.REGIONS} for k in UNCERTAIN
+    }
+    teacher_keep: list[tuple[int, np.ndarray]] = []  # network-size teacher depth, for mode F
+    m_factors: list[float] = []
+    by_mode: dict[str, list] = {}
+    panels: list[Path] = []
+    scored = 0
+    for i in range(n):
+        s = source.sample(i)
+        if s.gt is None:
+            continue
+        gt = np.nan_to_num(s.gt.astype(np.float32))
+        size = gt.shape
+        partial = s.partial_depth.astype(np.float32)
+        if partial.shape != size:
+            partial = resize_sparse_depth(partial, *size)
+        rgb, part = to_network(model, s.image, s.partial_depth)
+        outs = predict_network(model, rgb, part, ("stn", "mean", "pdc"))
+        up = {k: _resize_to(d[0, 0].float().cpu().numpy(), size) for k, (d, _) in outs.items()}
+        unc = {
+            k: _resize_to(u[0, 0].float().cpu().numpy(), size)
+            for k, (_, u) in outs.items()
+            if u is not None
+        }
+        up["ip_basic"] = ip_basic_extend(partial)
+        teacher_keep.append((i, outs["teacher"][0][0, 0].float().cpu().numpy()))
+        m_factors.append(M.scale_factor("M", up["teacher"], gt, partial, min_depth=cfg.min_depth))
+        scaled = {}
+        for name, (src, mode) in METHODS.items():
+            if mode == "F":
+                continue
+            pred = up[src] * M.scale_factor(mode, up[src], gt, partial, min_depth=cfg.min_depth)
+            scaled[name] = pred
+            scores[name].append(M.score_image(pred, gt, partial, cfg.min_depth, cfg.max_depth))
+        mode_name = s.record.resampling or ""
+        by_mode.setdefault(mode_name, []).append(scores[FULL][-1])
+        for name in UNCERTAIN:
+            _add_curves(
+                curves[name],
+                np.clip(scaled[name], cfg.min_depth, cfg.max_depth),
+                gt,
+                partial,
+                unc[METHODS[name][0]],
+                cfg,
+                seed=i,
+            )
+        if out_dir is not None and len(panels) < cfg.n_panels:
+            panels.append(
+                write_panel(
+                    Path(out_dir) / "panels" / f"sample_{i:05d}.png",
+                    s.image,
+                    partial,
+                    scaled[FULL],
+                    gt,
+                    unc["pdc"],
+                )
+            )
+        scored += 1
+        if progress is not None:
+            progress(i + 1, n)
+    if scored == 0:
+        raise ModelError("no sample of the evaluation split has ground truth")
+    fixed = M.fixed_scale(m_factors)
+    for i, t in teacher_keep:
+        s = source.sample(i)
+        gt = np.nan_to_num(s.gt.astype(np.float32))
+        partial = s.partial_depth.astype(np.float32)
+        if partial.shape != gt.shape:
+            partial = resize_sparse_depth(partial, *gt.shape)
+        scores["Teacher-F"].append(
+            M.score_image(
+                _resize_to(t, gt.shape) * fixed, gt, partial, cfg.min_depth, cfg.max_depth
+            )
+        )
+    table = {name: M.aggregate(rows) for name, rows in scores.items()}
+    modes = sorted(k for k in by_mode if k)
+    if len(modes) > 1:
+        for k in modes:
+            table[f"{FULL} [{k}]"] = M.aggregate(by_mode[k])
+    spars = {}
+    for name in UNCERTAIN:
+        spars[name] = {}
+        for region in M.REGIONS:
+            spars[name][region] = {}
+            for metric in AUSE_METRICS:
+                rows = curves[name][region][metric]
+                if not rows:
+                    continue
+                spars[name][region][metric] = {
+                    "fractions": rows[0]["fractions"].tolist(),
+                    "curve": np.mean([r["curve"] for r in rows], axis=0).tolist(),
+                    "oracle": np.mean([r["oracle"] for r in rows], axis=0).tolist(),
+                    "ause": float(np.mean([r["ause"] for r in rows])),
+                }
+                table[name][region]["all"][f"ause_{metric}"] = spars[name][region][metric]["ause"]
+    scale_modes = {name: mode for name, (_, mode) in METHODS.items()}
+    scale_modes.update({k: METHODS[FULL][1] for k in table if k not in scale_modes})
+    return EvalResult(table, scale_modes, spars, scored, modes, panels)
+
+
+def _add_curves(store: dict, pred, gt, partial, unc, cfg: EvalConfig, seed: int) -> None:
+    """AUSE of one image per region and metric; a region with more than cfg.ause_max_pixels
+    pixels is scored on a fixed random subset of that many (seeded by the image index)."""
+    rng = np.random.default_rng(seed)
+    for region, mask in M.region_masks(gt, partial, cfg.min_depth).items():
+        idx = np.flatnonzero(mask)
+        if idx.size < cfg.ause_steps:
+            continue
+        if idx.size > cfg.ause_max_pixels:
+            idx = np.sort(rng.choice(idx, cfg.ause_max_pixels, replace=False))
+        p, g, u = pred.ravel()[idx], gt.ravel()[idx], unc.ravel()[idx]
+        for metric in AUSE_METRICS:
+            store[region][metric].append(M.ause(p, g, u, metric, cfg.ause_steps))
+
+
+def _colour(
+    x: np.ndarray, lo: float, hi: float, cmap: int, valid: np.ndarray | None = None
+) -> np.ndarray:
+    """(H, W) values -> (H, W, 3) BGR uint8 through an OpenCV colour map; invalid pixels black."""
+    t = np.clip((x - lo) / max(hi - lo, 1e-9), 0, 1)
+    img = cv2.applyColorMap((t * 255).astype(np.uint8), cmap)
+    if valid is not None:
+        img[~valid] = 0
+    return img
+
+
+def panel_image(
+    image: np.ndarray, partial: np.ndarray, pred: np.ndarray, gt: np.ndarray, unc: np.ndarray
+) -> np.ndarray:
+    """The paper's figure layout in one row: image, partial depth, prediction, error map (AbsRel
+    on valid GT, 0 to 0.5), uncertainty. Depths share one inverse-depth colour scale."""
+    size = gt.shape
+    img = cv2.cvtColor(
+        cv2.resize(image, (size[1], size[0])) if image.shape[:2] != size else image,
+        cv2.COLOR_RGB2BGR,
+    )
+    valid = M.valid_gt(gt)
+    hi_d = float(np.percentile(gt[valid], 95)) if valid.any() else float(pred.max())
+    inv = lambda d: 1.0 / np.maximum(d, 1e-3)  # noqa: E731 - near = bright, as in the paper's figures
+    lo_i, hi_i = 1.0 / max(hi_d, 1e-3), float(np.percentile(inv(pred), 99))
+    tiles = [
+        ("image", img),
+        ("partial depth", _colour(inv(partial), lo_i, hi_i, cv2.COLORMAP_MAGMA, partial > 0)),
+        ("prediction", _colour(inv(pred), lo_i, hi_i, cv2.COLORMAP_MAGMA)),
+        (
+            "error |d-d*|/d*",
+            _colour(np.abs(pred - gt) / np.maximum(gt, 1e-3), 0.0, 0.5, cv2.COLORMAP_JET, valid),
+        ),
+        (
+            "uncertainty",
+            _colour(unc, 0.0, float(np.percentile(unc, 99)) + 1e-6, cv2.COLORMAP_VIRIDIS),
+        ),
+    ]
+    out = []
+    for label, tile in tiles:
+        tile = tile.copy()
+        cv2.putText(
+            tile, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA
+        )
+        out.append(tile)
+    return np.concatenate(out, axis=1)
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_panel(path: Path, image, partial, pred, gt, unc) -> Path:
+    ok, buf = cv2.imencode(".png", panel_image(image, partial, pred, gt, unc))
+    if not ok:
+        raise ModelError(f"could not encode the panel for {path}")
+    _write_bytes(path, buf.tobytes())
+    return path
+
+
+def _clean(x):
+    """NaN -> None, recursively, so the JSON is standard."""
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_clean(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def table_json(result: EvalResult) -> dict:
+    """The table as `{method: {region: {range_bin: {metric: value}}}}`."""
+    return _clean(result.table)
+
+
+METRIC_HEADERS = {
+    "abs_rel": "AbsRel",
+    "sq_rel": "SqRel",
+    "rmse": "RMSE",
+    "rmse_log": "RMSE log",
+    "a1": "δ<1.25",
+    "a2": "δ<1.25²",
+    "a3": "δ<1.25³",
+}
+REGION_TITLES = {
+    "all": "all valid ground truth",
+    "outside": "only pixels outside the partial-depth input",
+}
+
+
+def to_markdown(result: EvalResult, title: str = "LEAD evaluation") -> str:
+    """One table per region (rows: method x range bin), then the uncertainty table."""
+    lines = [
+        f"# {title}",
+        "",
+        f"{result.n_images} images; metrics averaged per image; SC = scale correction (M: per-image GT median, F: fixed mean scale, P: from the partial depth, none).",
+    ]
+    if result.resampling_modes:
+        lines.append(f"Resampling modes: {', '.join(result.resampling_modes)}.")
+    for region in M.REGIONS:
+        lines += ["", f"## Region: {REGION_TITLES[region]}", ""]
+        lines.append(
+            "| Method | SC | Range | Images | " + " | ".join(METRIC_HEADERS.values()) + " |"
+        )
+        lines.append("|---|---|---|---|" + "---|" * len(METRIC_HEADERS))
+        for name, regions in result.table.items():
+            for rng, vals in regions[region].items():
+                cells = [_fmt(vals.get(k)) for k in METRIC_HEADERS]
+                lines.append(
+                    f"| {name} | {result.scale_modes.get(name, '')} | {rng} | {vals['n_images']} | "
+                    + " | ".join(cells)
+                    + " |"
+                )
+    lines += ["", "## Uncertainty (sparsification, AUSE; lower is better)", ""]
+    lines.append(
+        "| Method | Region | "
+        + " | ".join(f"AUSE {METRIC_HEADERS[m]}" for m in AUSE_METRICS)
+        + " |"
+    )
+    lines.append("|---|---|" + "---|" * len(AUSE_METRICS))
+    for name, regions in result.sparsification.items():
+        for region, per in regions.items():
+            lines.append(
+                f"| {name} | {region} | "
+                + " | ".join(_fmt(per.get(m, {}).get("ause")) for m in AUSE_METRICS)
+                + " |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(v) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v:.3f}"
+
+
+def write_outputs(result: EvalResult, out_dir: Path) -> list[Path]:
+    """results.md, results.json (the table) and sparsification.json into out_dir."""
+    out_dir = Path(out_dir)
+    paths = [out_dir / "results.md", out_dir / "results.json", out_dir / "sparsification.json"]
+    _write_bytes(paths[0], to_markdown(result).encode())
+    _write_bytes(paths[1], (json.dumps(table_json(result), indent=2) + "\n").encode())
+    _write_bytes(paths[2], (json.dumps(_clean(result.sparsification), indent=2) + "\n").encode())
+    return paths

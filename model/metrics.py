@@ -1,0 +1,233 @@
+"""THE one implementation of the depth metrics (numpy; train-time validation and lead-eval both
+import this module).
+
+Protocol (reference notes Part B §1.5, Monodepth2 `evaluate_depth.py`; LEAD paper §4):
+- per image: AbsRel, SqRel, RMSE, RMSE log, delta < 1.25, 1.25^2, 1.25^3 over the image's scored
+  pixels; the dataset figure is the mean over images that have scored pixels (per image, not per
+  pixel, as Monodepth2 does);
+- valid ground truth: finite and > `min_depth` (no 80 m cap: LEAD's scanner sees far beyond);
+- predictions are clamped to [min_depth, max_depth] after scaling (Monodepth2 clamps to 80 m);
+- range bins on the ground-truth depth: "<80m", ">80m" (LEAD Tab. 2), "all";
+- two regions, stated in every table: "all" (every valid GT pixel) and "outside" (only pixels
+  where the partial-depth input has no measurement, the depth-uncropping protocol of
+  prdepth's `masks = cropped_depth == 0`);
+- scale correction (LEAD Tab. 1 "SC"): "none"; "M" the per-image ratio median(GT)/median(pred)
+  over the valid GT; "F" one fixed factor, the mean of the per-image M factors over the test
+  set; "P" median(partial)/median(pred) over the measured partial-depth pixels.
+
+Shapes: pred, gt, partial, uncertainty are (H, W) float arrays in metres on the same grid.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import numpy as np
+
+from model.errors import ModelError
+
+METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+LOWER_IS_BETTER = {
+    "abs_rel": True,
+    "sq_rel": True,
+    "rmse": True,
+    "rmse_log": True,
+    "a1": False,
+    "a2": False,
+    "a3": False,
+}
+# name -> [low, high) in metres of ground truth.
+RANGE_BINS: dict[str, tuple[float, float]] = {
+    "<80m": (0.0, 80.0),
+    ">80m": (80.0, math.inf),
+    "all": (0.0, math.inf),
+}
+REGIONS = ("all", "outside")
+SCALE_MODES = ("none", "M", "F", "P")
+
+
+def depth_errors(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """The seven metrics over matching 1-D arrays of positive depths (metres)."""
+    if pred.shape != gt.shape or pred.ndim != 1 or pred.size == 0:
+        raise ModelError(
+            f"depth_errors needs two equal non-empty 1-D arrays, got {pred.shape} and {gt.shape}"
+        )
+    pred, gt = pred.astype(np.float64), gt.astype(np.float64)
+    thresh = np.maximum(gt / pred, pred / gt)
+    diff = gt - pred
+    return {
+        "abs_rel": float(np.mean(np.abs(diff) / gt)),
+        "sq_rel": float(np.mean(diff**2 / gt)),
+        "rmse": float(np.sqrt(np.mean(diff**2))),
+        "rmse_log": float(np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2))),
+        "a1": float(np.mean(thresh < 1.25)),
+        "a2": float(np.mean(thresh < 1.25**2)),
+        "a3": float(np.mean(thresh < 1.25**3)),
+    }
+
+
+def valid_gt(gt: np.ndarray, min_depth: float = 1e-3) -> np.ndarray:
+    """(H, W) bool: finite ground truth deeper than min_depth."""
+    return np.isfinite(gt) & (gt > min_depth)
+
+
+def median_ratio(ref: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> float:
+    """median(ref[mask]) / median(pred[mask]); NaN when the mask is empty."""
+    if not mask.any():
+        return math.nan
+    return float(np.median(ref[mask]) / np.median(pred[mask]))
+
+
+def scale_factor(
+    mode: str,
+    pred: np.ndarray,
+    gt: np.ndarray | None,
+    partial: np.ndarray | None,
+    fixed: float | None = None,
+    min_depth: float = 1e-3,
+) -> float:
+    """The factor that `mode` multiplies the prediction by (see the module docstring).
+    "M" needs gt, "P" needs partial, "F" needs `fixed` (see `fixed_scale`). An image with no
+    pixel to take a P or M median over keeps factor 1."""
+    if mode == "none":
+        return 1.0
+    if mode == "F":
+        if fixed is None or not math.isfinite(fixed):
+            raise ModelError("scale mode F needs the fixed mean scale of the test set")
+        return float(fixed)
+    if mode == "M":
+        if gt is None:
+            raise ModelError("scale mode M needs ground truth")
+        r = median_ratio(gt, pred, valid_gt(gt, min_depth))
+    elif mode == "P":
+        if partial is None:
+            raise ModelError("scale mode P needs the partial depth")
+        r = median_ratio(partial, pred, partial > 0)
+    else:
+        raise ModelError(f"scale mode must be one of {SCALE_MODES}, got {mode!r}")
+    return r if math.isfinite(r) else 1.0
+
+
+def fixed_scale(m_factors: Iterable[float]) -> float:
+    """Mode F: the mean of the per-image M factors (LEAD Tab. 1, "a fixed scale that is the mean
+    scale")."""
+    vals = np.array([f for f in m_factors if math.isfinite(f)], dtype=np.float64)
+    if vals.size == 0:
+        raise ModelError("no image had ground truth to take an M scale from")
+    return float(vals.mean())
+
+
+def region_masks(
+    gt: np.ndarray, partial: np.ndarray, min_depth: float = 1e-3
+) -> dict[str, np.ndarray]:
+    """{"all": valid GT, "outside": valid GT where the partial depth has no measurement}."""
+    valid = valid_gt(gt, min_depth)
+    return {"all": valid, "outside": valid & ~(partial > 0)}
+
+
+def score_image(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    partial: np.ndarray,
+    min_depth: float = 1e-3,
+    max_depth: float = 1000.0,
+) -> dict[str, dict[str, dict[str, float] | None]]:
+    """{region: {range bin: metrics or None (no pixel)}} for one already-scaled prediction.
+    The prediction is clamped to [min_depth, max_depth]."""
+    if not (pred.shape == gt.shape == partial.shape):
+        raise ModelError(
+            f"pred, gt and partial must share a shape, got {pred.shape}, {gt.shape}, {partial.shape}"
+        )
+    pred = np.clip(pred, min_depth, max_depth)
+    out: dict[str, dict[str, dict[str, float] | None]] = {}
+    for region, mask in region_masks(gt, partial, min_depth).items():
+        out[region] = {}
+        for name, (lo, hi) in RANGE_BINS.items():
+            m = mask & (gt >= lo) & (gt < hi)
+            out[region][name] = depth_errors(pred[m], gt[m]) if m.any() else None
+    return out
+
+
+def aggregate(
+    scores: list[dict[str, dict[str, dict[str, float] | None]]],
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Mean over images of `score_image` results -> {region: {bin: {metric: mean, "n_images": k}}}.
+    A bin no image has pixels in gets NaN metrics and n_images 0."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for region in REGIONS:
+        out[region] = {}
+        for name in RANGE_BINS:
+            rows = [s[region][name] for s in scores if s[region][name] is not None]
+            agg = {k: float(np.mean([r[k] for r in rows])) if rows else math.nan for k in METRICS}
+            agg["n_images"] = len(rows)
+            out[region][name] = agg
+    return out
+
+
+def _pixel_terms(pred: np.ndarray, gt: np.ndarray, metric: str) -> np.ndarray:
+    """Per-pixel terms whose mean is the metric as an error (RMSE and RMSE log: before the
+    square root; deltas: 1 where the ratio fails the threshold, so the mean is 1 - delta)."""
+    p, g = pred.astype(np.float64), gt.astype(np.float64)
+    if metric == "rmse":
+        return (p - g) ** 2
+    if metric == "abs_rel":
+        return np.abs(p - g) / g
+    if metric == "sq_rel":
+        return (p - g) ** 2 / g
+    if metric == "rmse_log":
+        return (np.log(p) - np.log(g)) ** 2
+    k = {"a1": 1, "a2": 2, "a3": 3}.get(metric)
+    if k is None:
+        raise ModelError(f"metric must be one of {METRICS}, got {metric!r}")
+    return (np.maximum(p / g, g / p) >= 1.25**k).astype(np.float64)
+
+
+def sparsification(
+    pred: np.ndarray, gt: np.ndarray, order: np.ndarray, metric: str = "rmse", n_steps: int = 20
+) -> np.ndarray:
+    """Sparsification curve over 1-D arrays: the metric (as an error: deltas become 1 - delta)
+    on the pixels left after removing the first round(f N) pixels of `order` (most uncertain
+    first), for f = 0, 1/n_steps, ..., (n_steps - 1)/n_steps -> (n_steps,) array. Suffix sums of
+    the per-pixel terms give every point in one pass."""
+    n = pred.size
+    terms = _pixel_terms(pred, gt, metric)[order]
+    suffix = np.cumsum(terms[::-1])[::-1]  # suffix[k] = sum of terms[k:]
+    starts = np.array([round(k / n_steps * n) for k in range(n_steps)])
+    curve = suffix[starts] / (n - starts)
+    return np.sqrt(curve) if metric in ("rmse", "rmse_log") else curve
+
+
+def ause(
+    pred: np.ndarray, gt: np.ndarray, unc: np.ndarray, metric: str = "rmse", n_steps: int = 20
+) -> dict[str, object]:
+    """Area under the sparsification error (Ilg et al. 2018; Poggi et al. 2020) for one image.
+
+    pred, gt, unc: 1-D arrays over the scored pixels. The sparsification curve removes pixels by
+    decreasing uncertainty, the oracle by decreasing true error (the metric's own per-pixel error:
+    |d - d*| for RMSE, |d - d*|/d* for AbsRel and SqRel, the log error for RMSE log and the ratio
+    for deltas); AUSE is the trapezoid area of their difference over the removed fraction
+    [0, (n_steps - 1)/n_steps], in the metric's units (not normalised).
+    """
+    if not (pred.shape == gt.shape == unc.shape) or pred.ndim != 1 or pred.size < n_steps:
+        raise ModelError(
+            f"ause needs equal 1-D arrays of at least {n_steps} pixels, got {pred.shape}, {gt.shape}, {unc.shape}"
+        )
+    # The oracle's order: the metric's own per-pixel error (for deltas, the depth ratio).
+    err = (
+        _pixel_terms(pred, gt, metric)
+        if metric in ("rmse", "abs_rel", "sq_rel", "rmse_log")
+        else np.maximum(pred / gt, gt / pred)
+    )
+    # Stable sorts with a fixed tie order, so equal uncertainties give a reproducible curve.
+    by_unc = np.argsort(-unc, kind="stable")
+    by_err = np.argsort(-err, kind="stable")
+    curve = sparsification(pred, gt, by_unc, metric, n_steps)
+    oracle = sparsification(pred, gt, by_err, metric, n_steps)
+    fractions = np.arange(n_steps) / n_steps
+    return {
+        "ause": float(np.trapezoid(curve - oracle, fractions)),
+        "fractions": fractions,
+        "curve": curve,
+        "oracle": oracle,
+    }

@@ -1,0 +1,536 @@
+"""Training: the teacher phase (STN + pose network, paper §3.2 and Eq. L_t), then the generator
+phase (PPG with its per-stage discriminators, Eq. L_s and L_GAN).
+
+`train(cfg, source, out_dir)` is a plain loop over global steps 0 .. teacher_steps +
+generator_steps. Every `checkpoint_every` steps it writes `out_dir/checkpoints/step_NNNNNNN.pt`
+(all weights, optimiser states, the step, torch's RNG states and the resolved config), so a
+killed run resumes exactly where its last checkpoint left off; the batches depend on the step
+alone (`model.data.StepBatches`). The end writes `out_dir/model.pt` (weights + config) for
+`lead-eval` and `model.inference.load_checkpoint`. Checkpoints load with weights_only=True.
+
+Devices: CPU by default (`device: auto` takes CUDA when present, with bf16/fp16 autocast when
+`amp`). Several GPUs: launch with `torchrun --nproc_per_node N`; each process reads RANK,
+WORLD_SIZE and LOCAL_RANK, takes its share of every step's items, and gradients are averaged
+with `torch.distributed.all_reduce` after each backward (the generator runs five stage forwards
+and the discriminators two per step before one backward, which DistributedDataParallel's
+one-forward-one-backward hooks do not cover). Only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model.config import TrainConfig
+from model.data import FrameDataset, SampleSource, StepBatches, make_loader
+from model.errors import ModelError
+from model.geometry import warp
+from model.losses import (
+    discriminator_loss,
+    generator_adversarial_loss,
+    min_reprojection,
+    partial_depth_loss,
+    pseudo_depth_loss,
+    smoothness,
+)
+from model.pose import PoseNet, pose_matrices, relative_poses
+from model.ppg import (
+    Discriminator,
+    crop,
+    discriminator_augment,
+    median_ratio_mix,
+    offsets,
+    pad_into,
+    relative_boxes,
+    stage_boxes,
+    teacher_scale,
+)
+from model.stn import DepthNet
+
+CHECKPOINT_FORMAT = 1
+
+
+class LeadModels(nn.Module):
+    """All trained networks: teacher (STN), pose, generator (PPG) and one discriminator per stage."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        super().__init__()
+        m = cfg.model
+        common = {
+            "num_layers": m.encoder_layers,
+            "width": m.encoder_width,
+            "stem_channels": m.stem_channels,
+            "decoder_channels": tuple(m.decoder_channels),
+            "scales": tuple(m.scales),
+            "min_depth": m.min_depth,
+            "max_depth": m.max_depth,
+            "init_depth": m.init_depth,
+        }
+        self.teacher = DepthNet(**common, dropout=0.0)
+        self.generator = DepthNet(**common, dropout=m.dropout)
+        self.pose = PoseNet(
+            m.pose_layers, width=m.pose_width, translation_scale=m.pose_translation_scale
+        )
+        self.discs = nn.ModuleList(
+            [Discriminator(m.disc_width, m.min_depth, m.max_depth) for _ in range(m.n_stages)]
+        )
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What the training loop reports after each step (the CLI draws a progress bar from it)."""
+
+    phase: str  # "teacher" or "generator"
+    step: int  # global step just finished, 1-based
+    total: int  # teacher_steps + generator_steps
+    losses: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Dist:
+    rank: int
+    world: int
+    device: torch.device
+    owns_group: bool = False  # this call joined the process group (and leaves it at the end)
+
+
+def setup_distributed(device_pref: str) -> Dist:
+    """The process's rank and device; joins the process group when torchrun launched it."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device_pref == "cuda" and not torch.cuda.is_available():
+        raise ModelError("device 'cuda' was asked for but torch sees no CUDA device")
+    use_cuda = device_pref == "cuda" or (device_pref == "auto" and torch.cuda.is_available())
+    device = torch.device(f"cuda:{local}") if use_cuda else torch.device("cpu")
+    if use_cuda:
+        torch.cuda.set_device(device)
+    owns = world > 1 and not torch.distributed.is_initialized()
+    if owns:
+        torch.distributed.init_process_group(backend="nccl" if use_cuda else "gloo")
+    return Dist(rank=rank, world=world, device=device, owns_group=owns)
+
+
+def average_gradients(module: nn.Module, world: int) -> None:
+    """Mean of every parameter gradient over the processes (one flat all-reduce)."""
+    if world <= 1:
+        return
+    grads = [p.grad for p in module.parameters() if p.grad is not None]
+    if not grads:
+        return
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    torch.distributed.all_reduce(flat)
+    flat /= world
+    k = 0
+    for g in grads:
+        g.copy_(flat[k : k + g.numel()].view_as(g))
+        k += g.numel()
+
+
+def _autocast(device: torch.device, amp: bool):
+    if device.type != "cuda" or not amp:
+        return nullcontext()
+    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return torch.autocast("cuda", dtype=dtype)
+
+
+def _floats(terms: dict) -> dict[str, float]:
+    return {
+        k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for k, v in terms.items()
+    }
+
+
+def teacher_losses(
+    models: LeadModels, batch, cfg: TrainConfig, automask: bool | None = None
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Paper Eq. L_t = w_pe L_pe + w_p L_part + w_s L_smooth, over the output scales.
+
+    automask: auto-masking on or off (None: the config's `automask`; `_step` turns it off before
+    `automask_after`). Every scale's depth is upsampled to the input size before warping
+    (Monodepth2's full-res multi-scale); the smoothness term is taken at the scale's own size with weight w_s / 2^s;
+    the scale terms are averaged (w_s = 1/|scales| in Eq. L_pe).
+    """
+    lc = cfg.loss
+    automask = lc.automask if automask is None else automask
+    frames, aug = batch.frames, batch.frames_aug
+    target = frames[:, 1]
+    depths = models.teacher(aug[:, 1], batch.partial)
+    poses = relative_poses(models.pose, aug[:, 0], aug[:, 1], aug[:, 2])
+    T = pose_matrices(poses)
+    size = tuple(target.shape[-2:])
+    pe_sum = part_sum = smooth_sum = 0.0
+    for s, d in depths.items():
+        full = d if s == 0 else F.interpolate(d, size=size, mode="bilinear", align_corners=False)
+        with torch.autocast(full.device.type, enabled=False):
+            full32 = full.float()
+            warped = [
+                warp(frames[:, 0].float(), full32, batch.K, T[-1].float()),
+                warp(frames[:, 2].float(), full32, batch.K, T[1].float()),
+            ]
+        sources = [frames[:, 0], frames[:, 2]] if automask else None
+        pe, _ = min_reprojection(target, warped, sources, lc.ssim_weight)
+        pe_sum = pe_sum + pe
+        part_sum = part_sum + partial_depth_loss(full, batch.partial)
+        img_s = target if s == 0 else F.interpolate(target, size=tuple(d.shape[-2:]), mode="area")
+        smooth_sum = smooth_sum + smoothness(d, img_s) / 2**s
+    n = len(depths)
+    pe, part, smooth = pe_sum / n, part_sum / n, smooth_sum / n
+    total = lc.w_pe * pe + lc.w_part * part + lc.w_smooth * smooth
+    return total, _floats({"loss": total, "photo": pe, "partial": part, "smooth": smooth})
+
+
+def generator_losses(
+    models: LeadModels, batch, cfg: TrainConfig, automask: bool | None = None
+) -> tuple[torch.Tensor, dict[str, float], list]:
+    """Paper Eq. L_s = w_peg L_peg + w_pse L_pseudo + w_G L_GAN, averaged over the stages.
+
+    Stage i (1..n): D_i^m by Eq. (1) from the previous stage's depth and the teacher's crop, one
+    dropout sample D_i = G(RGB crop, D_i^m); L_peg warps the full t-1/t+1 frames with D_i and the
+    pose translation scaled by s (Eq. t-hat = t s); L_pseudo compares D_i with s D_blur;
+    L_GAN's generator side scores D_i on the previous stage's box ("the cropped depth in this
+    stage which aligns with RGB images of the previous stage is regarded as the false samples"),
+    restricted to where the previous depth is defined, so stage 1's fake has the same support as
+    its real sample, the (possibly sparse) partial depth. The previous stage's depth is detached:
+    each stage learns from its input, as at test time.
+    Returns (loss, logs, pairs): pairs holds, per stage, (RGB, real depth, fake depth detached)
+    for the discriminator update.
+    """
+    lc, mc = cfg.loss, cfg.model
+    automask = lc.automask if automask is None else automask
+    frames, aug, K = batch.frames, batch.frames_aug, batch.K
+    rgb, rgb_aug, partial = frames[:, 1], aug[:, 1], batch.partial
+    with torch.no_grad():
+        teacher_depth = models.teacher(rgb_aug, partial)[0].float()
+        s = teacher_scale(teacher_depth, partial)
+        pseudo = s.view(-1, 1, 1, 1) * teacher_depth
+        T = pose_matrices(relative_poses(models.pose, aug[:, 0], aug[:, 1], aug[:, 2]), s)
+    boxes = stage_boxes(partial > 0, mc.n_stages)
+    prev = crop(partial, boxes[0])
+    peg_sum = pse_sum = adv_sum = 0.0
+    pairs = []
+    for i in range(1, mc.n_stages + 1):
+        b = boxes[i]
+        prev_pad = pad_into(prev, boxes[i - 1], b)
+        _, mixed = median_ratio_mix(prev_pad, crop(teacher_depth, b), mc.mix_support)
+        d_i = models.generator(crop(rgb_aug, b), mixed)[0]
+        off = offsets(b, device=rgb.device)
+        with torch.autocast(d_i.device.type, enabled=False):
+            d32 = d_i.float()
+            warped = [
+                warp(frames[:, 0].float(), d32, K, T[-1].float(), off),
+                warp(frames[:, 2].float(), d32, K, T[1].float(), off),
+            ]
+        sources = [crop(frames[:, 0], b), crop(frames[:, 2], b)] if automask else None
+        peg, _ = min_reprojection(crop(rgb, b), warped, sources, lc.ssim_weight)
+        pse = pseudo_depth_loss(d_i, crop(pseudo, b), lc.pseudo_ssim_weight)
+        rgb_prev = crop(rgb, boxes[i - 1])
+        fake = crop(d_i, relative_boxes(boxes[i - 1], b)) * (prev > 0)
+        fr, fd = discriminator_augment(rgb_prev, fake, lc.disc_depth_scale, lc.disc_size_scale)
+        adv = generator_adversarial_loss(models.discs[i - 1](fr, fd))
+        peg_sum, pse_sum, adv_sum = peg_sum + peg, pse_sum + pse, adv_sum + adv
+        pairs.append((rgb_prev, prev, fake.detach()))
+        prev = d_i.detach()
+    n = mc.n_stages
+    peg, pse, adv = peg_sum / n, pse_sum / n, adv_sum / n
+    total = lc.w_peg * peg + lc.w_pseudo * pse + lc.w_gan * adv
+    logs = _floats({"loss": total, "photo": peg, "pseudo": pse, "adv": adv, "scale": s.mean()})
+    return total, logs, pairs
+
+
+def discriminator_losses(models: LeadModels, pairs: list, cfg: TrainConfig) -> torch.Tensor:
+    """Paper Eq. L_GAN, the discriminators' side, with the §3.3 scheme: at stage i the previous
+    stage's depth is real and this stage's is fake, each with its own random depth scale and size
+    (`discriminator_augment`)."""
+    lc = cfg.loss
+    total = 0.0
+    for disc, (rgb, real, fake) in zip(models.discs, pairs):
+        rr, rd = discriminator_augment(rgb, real, lc.disc_depth_scale, lc.disc_size_scale)
+        fr, fd = discriminator_augment(rgb, fake, lc.disc_depth_scale, lc.disc_size_scale)
+        total = total + discriminator_loss(disc(rr, rd), disc(fr, fd))
+    return total / len(pairs)
+
+
+class Optimisers:
+    """Adam for teacher + pose, for the generator, and for the discriminators, with one GradScaler
+    each (active only for fp16 autocast)."""
+
+    def __init__(self, models: LeadModels, cfg: TrainConfig, device: torch.device) -> None:
+        o = cfg.optim
+        self.teacher = torch.optim.Adam(
+            [*models.teacher.parameters(), *models.pose.parameters()], lr=o.lr
+        )
+        self.generator = torch.optim.Adam(models.generator.parameters(), lr=o.lr)
+        self.disc = torch.optim.Adam(models.discs.parameters(), lr=o.disc_lr, betas=(0.5, 0.999))
+        fp16 = device.type == "cuda" and cfg.amp and not torch.cuda.is_bf16_supported()
+        self.scalers = {
+            k: torch.amp.GradScaler("cuda", enabled=fp16) for k in ("teacher", "generator", "disc")
+        }
+
+    def state_dict(self) -> dict:
+        return {
+            "teacher": self.teacher.state_dict(),
+            "generator": self.generator.state_dict(),
+            "disc": self.disc.state_dict(),
+            "scalers": {k: v.state_dict() for k, v in self.scalers.items()},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.teacher.load_state_dict(state["teacher"])
+        self.generator.load_state_dict(state["generator"])
+        self.disc.load_state_dict(state["disc"])
+        for k, v in self.scalers.items():
+            v.load_state_dict(state["scalers"][k])
+
+
+def _set_lr(
+    opt: torch.optim.Optimizer, base: float, phase_step: int, phase_steps: int, cfg: TrainConfig
+) -> None:
+    """Step decay at `lr_decay_at` of the phase (Monodepth2's StepLR at epoch 15 of 20), computed
+    from the step so it needs no scheduler state and steps after the optimiser as it should."""
+    decayed = phase_step >= math.ceil(cfg.optim.lr_decay_at * phase_steps)
+    for g in opt.param_groups:
+        g["lr"] = base * (cfg.optim.lr_decay if decayed else 1.0)
+
+
+def _backward_step(loss, opt, scaler, module: nn.Module, world: int) -> None:
+    opt.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    average_gradients(module, world)
+    scaler.step(opt)
+    scaler.update()
+
+
+def checkpoint_dir(out_dir: Path) -> Path:
+    return Path(out_dir) / "checkpoints"
+
+
+def latest_checkpoint(out_dir: Path) -> Path | None:
+    """The highest-step complete checkpoint (temporary files of an interrupted write are ignored)."""
+    found = sorted(checkpoint_dir(out_dir).glob("step_*.pt"))
+    return found[-1] if found else None
+
+
+def save_atomic(obj: dict, path: Path) -> None:
+    """torch.save to a temporary name in the same folder, then rename: never a partial file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def load_state(path: Path, device: torch.device | str = "cpu") -> dict:
+    """A checkpoint dict, loaded with weights_only=True (tensors and plain containers only)."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # torch raises a bare RuntimeError/UnpicklingError on bad files
+        raise ModelError(
+            f"{path}: not a loadable checkpoint ({type(err).__name__}: {err})"
+        ) from err
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ModelError(
+            f"{path}: expected a lead checkpoint of format {CHECKPOINT_FORMAT}, got {type(state).__name__} without it"
+        )
+    return state
+
+
+def _rng_state(device: torch.device) -> dict:
+    state = {"torch": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _set_rng_state(state: dict, device: torch.device) -> None:
+    torch.set_rng_state(state["torch"])
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
+class _Logger:
+    """losses.jsonl always; TensorBoard too when the tensorboard package is installed."""
+
+    def __init__(self, out_dir: Path) -> None:
+        self.path = Path(out_dir) / "losses.jsonl"
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:  # tensorboard is optional
+            self.tb = None
+        else:
+            self.tb = SummaryWriter(str(Path(out_dir) / "tensorboard"))
+
+    def log(self, phase: str, step: int, losses: dict[str, float]) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps({"phase": phase, "step": step, **losses}) + "\n")
+        if self.tb is not None:
+            for k, v in losses.items():
+                self.tb.add_scalar(f"{phase}/{k}", v, step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def train(
+    cfg: TrainConfig,
+    source: SampleSource,
+    out_dir: Path | str,
+    resume: bool = False,
+    callback: Callable[[Progress], None] | None = None,
+    stop_after: int | None = None,
+) -> Path:
+    """Train the teacher, then the generator; returns the path of `out_dir/model.pt`.
+
+    resume: continue from the latest checkpoint in out_dir (its config must equal `cfg`);
+    without it, an out_dir that already holds checkpoints is an error (nothing is overwritten).
+    stop_after: end after this global step (checkpointing it), as if killed; for tests and
+    staged runs. Returns the last checkpoint's path then.
+    """
+    out_dir = Path(out_dir)
+    dist = setup_distributed(cfg.device)
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    # From-scratch networks produce denormal floats that slow CPU kernels many times over.
+    torch.set_flush_denormal(True)
+    torch.manual_seed(cfg.seed)
+    models = LeadModels(cfg).to(dist.device)
+    opts = Optimisers(models, cfg, dist.device)
+    T_steps, G_steps = cfg.optim.teacher_steps, cfg.optim.generator_steps
+    total = T_steps + G_steps
+    start = 0
+    latest = latest_checkpoint(out_dir)
+    if latest is not None and not resume:
+        raise ModelError(
+            f"{out_dir} already holds checkpoints ({latest.name}); resume it or pick a new folder"
+        )
+    if resume and latest is not None:
+        state = load_state(latest, dist.device)
+        if state["config"] != cfg.model_dump(mode="json"):
+            raise ModelError(
+                f"{latest}: saved with a different config; resume with the run's own config.json"
+            )
+        models.load_state_dict(state["models"])
+        opts.load_state_dict(state["optimisers"])
+        _set_rng_state(state["rng"], dist.device)
+        start = int(state["step"])
+    if dist.rank == 0:
+        checkpoint_dir(out_dir).mkdir(parents=True, exist_ok=True)
+        _write_text_atomic(
+            out_dir / "config.json", json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n"
+        )
+    dataset = FrameDataset(source, cfg.data.height, cfg.data.width, cfg.data.augment)
+    end = total if stop_after is None else min(total, stop_after)
+    batches = StepBatches(
+        len(dataset), cfg.data.batch_size, cfg.seed, start, end, dist.rank, dist.world
+    )
+    logger = _Logger(out_dir) if dist.rank == 0 else None
+    try:
+        step = start
+        for batch in make_loader(dataset, batches, cfg.data.num_workers):
+            batch = batch.to(dist.device, non_blocking=True)
+            phase = "teacher" if step < T_steps else "generator"
+            if phase == "generator" and step == T_steps:
+                _start_generator(models)
+            losses = _step(models, opts, batch, cfg, dist, phase, step, T_steps, G_steps)
+            step += 1
+            if logger is not None and (step % cfg.log_every == 0 or step == end):
+                logger.log(phase, step, losses)
+            if dist.rank == 0 and (step % cfg.checkpoint_every == 0 or step == end):
+                _save_checkpoint(out_dir, models, opts, cfg, step, dist.device)
+            if callback is not None and dist.rank == 0:
+                callback(Progress(phase, step, total, losses))
+        if step < total:
+            return latest_checkpoint(out_dir) or out_dir
+        final = out_dir / "model.pt"
+        if dist.rank == 0:
+            save_atomic(model_state(models, cfg, step), final)
+        if dist.world > 1:
+            torch.distributed.barrier()  # no rank returns before model.pt exists
+        return final
+    finally:
+        if logger is not None:
+            logger.close()
+        if dist.owns_group:
+            torch.distributed.destroy_process_group()
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _start_generator(models: LeadModels) -> None:
+    """§3.2: the generator "shares the encoder and decoder structure and initialize[s] with the
+    weight of teacher network"."""
+    models.generator.load_state_dict(models.teacher.state_dict())
+
+
+def _step(models, opts, batch, cfg, dist, phase, step, T_steps, G_steps) -> dict[str, float]:
+    automask = cfg.loss.automask and step >= cfg.loss.automask_after
+    if phase == "teacher":
+        models.teacher.train()
+        models.pose.train()
+        _set_lr(opts.teacher, cfg.optim.lr, step, T_steps, cfg)
+        with _autocast(dist.device, cfg.amp):
+            loss, logs = teacher_losses(models, batch, cfg, automask)
+        params = nn.ModuleList([models.teacher, models.pose])
+        _backward_step(loss, opts.teacher, opts.scalers["teacher"], params, dist.world)
+        return logs
+    models.teacher.eval()
+    models.pose.eval()
+    models.generator.train()
+    g_step = step - T_steps
+    _set_lr(opts.generator, cfg.optim.lr, g_step, G_steps, cfg)
+    _set_lr(opts.disc, cfg.optim.disc_lr, g_step, G_steps, cfg)
+    with _autocast(dist.device, cfg.amp):
+        loss, logs, pairs = generator_losses(models, batch, cfg, automask)
+    _backward_step(loss, opts.generator, opts.scalers["generator"], models.generator, dist.world)
+    with _autocast(dist.device, cfg.amp):
+        d_loss = discriminator_losses(models, pairs, cfg)
+    _backward_step(d_loss, opts.disc, opts.scalers["disc"], models.discs, dist.world)
+    logs["disc"] = float(d_loss.detach())
+    return logs
+
+
+def model_state(models: LeadModels, cfg: TrainConfig, step: int) -> dict:
+    """The inference checkpoint: weights of teacher, pose and generator, and the config."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "kind": "model",
+        "config": cfg.model_dump(mode="json"),
+        "step": step,
+        "models": {k: getattr(models, k).state_dict() for k in ("teacher", "pose", "generator")},
+    }
+
+
+def _save_checkpoint(out_dir: Path, models, opts, cfg, step: int, device: torch.device) -> None:
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "kind": "training",
+        "config": cfg.model_dump(mode="json"),
+        "step": step,
+        "models": models.state_dict(),
+        "optimisers": opts.state_dict(),
+        "rng": _rng_state(device),
+    }
+    save_atomic(state, checkpoint_dir(out_dir) / f"step_{step:07d}.pt")
+    for old in sorted(checkpoint_dir(out_dir).glob("step_*.pt"))[: -cfg.keep_checkpoints]:
+        old.unlink()

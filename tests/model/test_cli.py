@@ -1,0 +1,91 @@
+"""lead-train and lead-eval end to end on a synthetic dataset in the store's format."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+import cli
+from dataset.store import DatasetReader
+from model.inference import load_checkpoint, predict
+from tests.model.helpers import MICRO_MODEL
+from tests.model.synthetic import write_dataset
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("ds") / "ds", [0, 1], [7], frames=2)
+
+
+def _micro_yaml(path, teacher=2, generator=2):
+    cfg = {
+        "threads": 1,
+        "model": {**MICRO_MODEL, "decoder_channels": list(MICRO_MODEL["decoder_channels"])},
+        "data": {"batch_size": 2},
+        "optim": {"teacher_steps": teacher, "generator_steps": generator},
+    }
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def test_dump_config_is_strict_yaml(capsys, tmp_path):
+    assert cli.train_main(["--preset", "paper", "--dump-config"]) == 0
+    cfg = yaml.safe_load(capsys.readouterr().out)
+    assert cfg["model"]["n_stages"] == 5 and cfg["model"]["n_samples"] == 5
+    assert cfg["loss"]["disc_depth_scale"] == [0.8, 1.2] and cfg["loss"]["disc_size_scale"] == [
+        0.5,
+        1.8,
+    ]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model:\n  n_stage: 3\n")
+    assert cli.train_main(["--config", str(bad), "--dump-config"]) == 2
+    assert "n_stage" in capsys.readouterr().err
+
+
+def test_train_then_eval(ds, tmp_path, capsys):
+    run = tmp_path / "run"
+    cfg = _micro_yaml(tmp_path / "micro.yaml")
+    assert (
+        cli.train_main([str(ds), "--out", str(run), "--preset", "tiny", "--config", str(cfg)]) == 0
+    )
+    assert (run / "model.pt").exists()
+    capsys.readouterr()
+    out = tmp_path / "eval"
+    assert cli.eval_main([str(run / "model.pt"), str(ds), "--json", "--out", str(out)]) == 0
+    table = json.loads(capsys.readouterr().out)
+    assert set(table) >= {
+        "STN",
+        "STN+PPG",
+        "STN+PPG+PDC",
+        "IP-Basic",
+        "MonoDepth2-P",
+        "Teacher-M",
+        "Teacher-F",
+    }
+    assert set(table["STN+PPG+PDC"]) == {"all", "outside"}
+    assert set(table["STN+PPG+PDC"]["outside"]) == {"<80m", ">80m", "all"}
+    assert table["IP-Basic"]["all"]["all"]["n_images"] == 2
+    assert "ause_rmse" in table["STN+PPG+PDC"]["all"]["all"]
+    assert (out / "results.md").read_text().count("## Region:") == 2
+    assert json.loads((out / "results.json").read_text()) == table
+    panels = sorted((out / "panels").glob("*.png"))
+    assert len(panels) == 2
+    import cv2
+
+    assert cv2.imread(str(panels[0])).shape == (64, 96 * 5, 3)
+    # The inference API on a stored sample.
+    model = load_checkpoint(run / "model.pt")
+    s = DatasetReader(ds, "test").sample(0)
+    pred = predict(model, s.image, s.partial_depth, s.K)
+    assert pred.depth.shape == s.image.shape[:2] and pred.uncertainty.shape == s.image.shape[:2]
+    assert np.isfinite(pred.depth).all() and (pred.uncertainty >= 0).all()
+    # Resuming a finished run is a no-op that returns the model.
+    assert cli.train_main([str(ds), "--out", str(run), "--resume"]) == 0
+
+
+def test_eval_reports_a_missing_checkpoint(ds, capsys):
+    assert cli.eval_main(["/nonexistent/model.pt", str(ds)]) == 2
+    assert "no such file" in capsys.readouterr().err

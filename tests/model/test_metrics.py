@@ -1,0 +1,128 @@
+"""The depth metrics against hand-computed values."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from model.errors import ModelError
+from model.metrics import (
+    aggregate,
+    ause,
+    depth_errors,
+    fixed_scale,
+    region_masks,
+    scale_factor,
+    score_image,
+)
+
+
+def test_depth_errors_by_hand():
+    gt = np.array([10.0, 20.0, 40.0])
+    pred = np.array([12.0, 20.0, 20.0])
+    e = depth_errors(pred, gt)
+    assert e["abs_rel"] == pytest.approx((0.2 + 0 + 0.5) / 3)
+    assert e["sq_rel"] == pytest.approx((4 / 10 + 0 + 400 / 40) / 3)
+    assert e["rmse"] == pytest.approx(math.sqrt((4 + 0 + 400) / 3))
+    assert e["rmse_log"] == pytest.approx(
+        math.sqrt((math.log(10 / 12) ** 2 + 0 + math.log(2) ** 2) / 3)
+    )
+    # max ratios: 1.2, 1, 2 -> < 1.25: 2 of 3; < 1.5625: 2 of 3; < 1.953: 2 of 3.
+    assert (e["a1"], e["a2"], e["a3"]) == pytest.approx((2 / 3, 2 / 3, 2 / 3))
+
+
+def test_depth_errors_rejects_empty():
+    with pytest.raises(ModelError, match="non-empty"):
+        depth_errors(np.array([]), np.array([]))
+
+
+def test_scale_modes():
+    gt = np.array([[10.0, 20.0, 30.0, 0.0]])
+    pred = np.array([[5.0, 10.0, 15.0, 99.0]])
+    partial = np.array([[0.0, 40.0, 0.0, 0.0]])
+    assert scale_factor("none", pred, gt, partial) == 1.0
+    assert scale_factor("M", pred, gt, partial) == pytest.approx(2.0)  # 20 / 10 over valid GT
+    assert scale_factor("P", pred, gt, partial) == pytest.approx(4.0)  # 40 / 10 on the input pixel
+    assert scale_factor("F", pred, gt, partial, fixed=1.5) == 1.5
+    assert fixed_scale([2.0, 4.0, math.nan]) == pytest.approx(3.0)
+    with pytest.raises(ModelError, match="fixed mean scale"):
+        scale_factor("F", pred, gt, partial)
+    with pytest.raises(ModelError, match="scale mode must be"):
+        scale_factor("Q", pred, gt, partial)
+    assert scale_factor("P", pred, gt, np.zeros_like(partial)) == 1.0  # nothing to scale from
+
+
+def test_regions_and_range_bins():
+    gt = np.array([[10.0, 50.0, 100.0, 200.0, 0.0, np.nan]])
+    partial = np.array([[10.0, 0.0, 0.0, 200.0, 0.0, 0.0]])
+    masks = region_masks(gt, partial)
+    assert masks["all"].tolist() == [[True, True, True, True, False, False]]
+    assert masks["outside"].tolist() == [[False, True, True, False, False, False]]
+    pred = gt.copy()
+    pred[0, 1] = 100.0  # the one wrong pixel: 50 m predicted as 100 m
+    pred = np.nan_to_num(pred)
+    s = score_image(pred, np.nan_to_num(gt), partial)
+    assert s["all"]["<80m"]["abs_rel"] == pytest.approx(0.5)  # pixels 10 m and 50 m
+    assert s["all"][">80m"]["abs_rel"] == 0.0  # 100 m, 200 m
+    assert s["all"]["all"]["abs_rel"] == pytest.approx(0.25)
+    assert s["outside"]["<80m"]["abs_rel"] == pytest.approx(1.0)  # only the 50 m pixel
+    assert s["outside"][">80m"]["rmse"] == 0.0  # only the 100 m pixel
+    assert s["outside"]["all"]["a1"] == pytest.approx(0.5)
+
+
+def test_aggregate_averages_per_image_not_per_pixel():
+    big = score_image(np.full((1, 4), 10.0), np.full((1, 4), 10.0), np.zeros((1, 4)))  # 4 px, exact
+    small = score_image(np.array([[20.0]]), np.array([[10.0]]), np.zeros((1, 1)))  # 1 px, AbsRel 1
+    agg = aggregate([big, small])
+    assert agg["all"]["all"]["abs_rel"] == pytest.approx(0.5)  # per pixel it would be 0.2
+    assert agg["all"]["all"]["n_images"] == 2
+    assert agg["all"][">80m"]["n_images"] == 0 and math.isnan(agg["all"][">80m"]["rmse"])
+
+
+def test_prediction_is_clamped():
+    s = score_image(np.array([[5000.0]]), np.array([[100.0]]), np.zeros((1, 1)), max_depth=200.0)
+    assert s["all"]["all"]["abs_rel"] == pytest.approx(1.0)
+
+
+def test_ause_zero_when_uncertainty_orders_like_the_error():
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(5, 50, 200)
+    pred = gt + rng.normal(0, 2, 200)
+    err = np.abs(pred - gt)
+    assert ause(pred, gt, err, "rmse")["ause"] == pytest.approx(0.0, abs=1e-12)
+    assert ause(pred, gt, err / gt, "abs_rel")["ause"] == pytest.approx(0.0, abs=1e-12)
+    assert (
+        ause(pred, gt, -err, "rmse")["ause"] > ause(pred, gt, rng.random(200), "rmse")["ause"] > 0
+    )
+
+
+def test_ause_known_case():
+    # Four pixels with errors 4, 3, 2, 1 (gt 10); n_steps 4 removes 0, 1, 2, 3 pixels.
+    gt = np.full(4, 10.0)
+    pred = gt + np.array([4.0, 3.0, 2.0, 1.0])
+    out = ause(pred, gt, np.array([1.0, 2.0, 3.0, 4.0]), "rmse", n_steps=4)  # worst order
+    rmse = lambda e: math.sqrt(np.mean(np.square(e)))  # noqa: E731
+    oracle = [rmse([4, 3, 2, 1]), rmse([3, 2, 1]), rmse([2, 1]), rmse([1])]
+    curve = [rmse([4, 3, 2, 1]), rmse([4, 3, 2]), rmse([4, 3]), rmse([4])]
+    assert out["oracle"].tolist() == pytest.approx(oracle)
+    assert out["curve"].tolist() == pytest.approx(curve)
+    diff = np.array(curve) - np.array(oracle)
+    expected = sum((diff[k] + diff[k + 1]) / 2 * 0.25 for k in range(3))
+    assert out["ause"] == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("metric", ["rmse", "abs_rel", "sq_rel", "rmse_log", "a1", "a3"])
+def test_sparsification_matches_the_metric_on_the_kept_pixels(metric):
+    from model.metrics import sparsification
+
+    rng = np.random.default_rng(1)
+    gt = rng.uniform(5, 80, 97)
+    pred = gt * rng.uniform(0.6, 1.6, 97)
+    order = rng.permutation(97)
+    curve = sparsification(pred, gt, order, metric, n_steps=10)
+    for k in range(10):
+        keep = order[round(k / 10 * 97) :]
+        v = depth_errors(pred[keep], gt[keep])[metric]
+        assert curve[k] == pytest.approx(1 - v if metric in ("a1", "a2", "a3") else v)

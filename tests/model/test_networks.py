@@ -1,0 +1,106 @@
+"""Shapes of every network at a couple of input sizes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from model.decoder import DepthDecoder, depth_to_disp, disp_to_depth
+from model.errors import ModelError
+from model.pose import PoseNet
+from model.ppg import Discriminator
+from model.resnet import ResNetEncoder
+from model.stn import DepthNet, encode_depth
+
+SIZES = [(64, 96), (70, 100)]  # a multiple of 32 and an odd size
+
+
+@pytest.mark.parametrize(
+    ("layers", "channels"), [(18, [8, 8, 16, 32, 64]), (50, [8, 32, 64, 128, 256])]
+)
+@pytest.mark.parametrize("size", SIZES)
+def test_resnet_feature_pyramid(layers, channels, size):
+    enc = ResNetEncoder(layers, in_channels=5, width=8)
+    feats = enc(torch.rand(2, 5, *size))
+    assert enc.num_ch_enc == channels
+    assert [f.shape[1] for f in feats] == channels
+    h, w = size
+    for k, f in enumerate(feats):
+        # Each stride-2 stage rounds up (padding 1 or 3 with stride 2).
+        eh, ew = h, w
+        for _ in range(k + 1):
+            eh, ew = (eh + 1) // 2, (ew + 1) // 2
+        assert f.shape[-2:] == (eh, ew)
+
+
+def test_resnet_rejects_unknown_depth():
+    with pytest.raises(ModelError, match="ResNet depth must be one of"):
+        ResNetEncoder(34)
+
+
+@pytest.mark.parametrize("size", SIZES)
+def test_decoder_multiscale_outputs(size):
+    enc = ResNetEncoder(18, 3, width=8)
+    dec = DepthDecoder(enc.num_ch_enc, num_ch_dec=(4, 4, 8, 8, 16))
+    with torch.no_grad():
+        out = dec(enc(torch.rand(1, 3, *size)), out_size=size)
+    assert sorted(out) == [0, 1, 2, 3]
+    assert out[0].shape == (1, 1, *size)
+    for s in (1, 2, 3):
+        assert out[s].shape[-2:] == enc(torch.rand(1, 3, *size))[s - 1].shape[-2:]
+        assert float(out[s].min()) >= 0 and float(out[s].max()) <= 1
+
+
+def test_disp_depth_roundtrip():
+    d = torch.tensor([0.1, 1.0, 10.0, 100.0])
+    assert torch.allclose(disp_to_depth(depth_to_disp(d, 0.1, 100.0), 0.1, 100.0), d, rtol=1e-5)
+    assert float(disp_to_depth(torch.tensor(0.0), 0.1, 100.0)) == pytest.approx(100.0)
+    assert float(disp_to_depth(torch.tensor(1.0), 0.1, 100.0)) == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("size", SIZES)
+def test_depthnet_outputs_depth_in_range(size):
+    net = DepthNet(
+        18,
+        width=8,
+        stem_channels=4,
+        decoder_channels=(4, 4, 8, 8, 16),
+        min_depth=0.5,
+        max_depth=80.0,
+    ).eval()
+    partial = torch.zeros(2, 1, *size)
+    partial[:, :, 20:30, 30:40] = 12.0
+    with torch.no_grad():
+        out = net(torch.rand(2, 3, *size), partial)
+    assert out[0].shape == (2, 1, *size)
+    assert float(out[0].min()) >= 0.5 - 1e-4 and float(out[0].max()) <= 80.0 + 1e-3
+
+
+def test_encode_depth_channels():
+    d = torch.tensor([[[[0.0, 0.1, 100.0, 1000.0]]]])
+    enc = encode_depth(d, 0.1, 100.0)
+    assert enc.shape == (1, 2, 1, 4)
+    assert enc[0, 1, 0].tolist() == [0.0, 1.0, 1.0, 1.0]
+    assert enc[0, 0, 0].tolist() == pytest.approx([0.0, 0.0, 1.0, 1.0])
+
+
+def test_generator_dropout_samples_differ_in_eval_mode_teacher_does_not():
+    kw = {"width": 8, "stem_channels": 4, "decoder_channels": (4, 4, 8, 8, 16)}
+    gen, teacher = DepthNet(**kw, dropout=0.3).eval(), DepthNet(**kw, dropout=0.0).eval()
+    x, d = torch.rand(1, 3, 64, 64), torch.zeros(1, 1, 64, 64)
+    with torch.no_grad():
+        assert not torch.equal(gen(x, d)[0], gen(x, d)[0])
+        assert torch.equal(teacher(x, d)[0], teacher(x, d)[0])
+
+
+@pytest.mark.parametrize("size", SIZES)
+def test_posenet_pair_output(size):
+    net = PoseNet(18, width=8, hidden=16)
+    aa, t = net(torch.rand(3, 3, *size), torch.rand(3, 3, *size))
+    assert aa.shape == (3, 3) and t.shape == (3, 3)
+
+
+@pytest.mark.parametrize("size", [(8, 8), (20, 33), (64, 96)])
+def test_discriminator_any_size(size):
+    disc = Discriminator(width=4)
+    assert disc(torch.rand(2, 3, *size), torch.rand(2, 1, *size) * 50).shape == (2,)
