@@ -54,11 +54,15 @@ def write_ply(path, xyz, intensity, *, encoding="binary_little_endian"):
         "element face 0\nproperty list uchar int vertex_indices\nend_header\n"
     )
     if encoding == "ascii":
-        rows = "".join(f"{x!r} {y!r} {z!r} {i!r}\n" for (x, y, z), i in zip(xyz.tolist(), intensity.tolist()))
+        rows = "".join(
+            f"{x!r} {y!r} {z!r} {i!r}\n" for (x, y, z), i in zip(xyz.tolist(), intensity.tolist())
+        )
         path.write_bytes(header.encode() + rows.encode())
         return
     order = "<" if encoding == "binary_little_endian" else ">"
-    dtype = np.dtype([("x", order + "f8"), ("y", order + "f8"), ("z", order + "f8"), ("i", order + "f4")])
+    dtype = np.dtype(
+        [("x", order + "f8"), ("y", order + "f8"), ("z", order + "f8"), ("i", order + "f4")]
+    )
     table = np.empty(len(xyz), dtype=dtype)
     table["x"], table["y"], table["z"], table["i"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity
     path.write_bytes(header.encode() + table.tobytes())
@@ -71,7 +75,9 @@ def write_pcd(path, xyz, intensity, *, encoding="binary"):
         f"POINTS {len(xyz)}\nDATA {encoding}\n"
     )
     if encoding == "ascii":
-        rows = "".join(f"{x!r} {y!r} {z!r} {i!r}\n" for (x, y, z), i in zip(xyz.tolist(), intensity.tolist()))
+        rows = "".join(
+            f"{x!r} {y!r} {z!r} {i!r}\n" for (x, y, z), i in zip(xyz.tolist(), intensity.tolist())
+        )
         path.write_bytes(header.encode() + rows.encode())
         return
     dtype = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("i", "<f4")])
@@ -93,16 +99,21 @@ def _ptx_scan_text(xyz, intensity, T, *, rgb=False, misses=0):
     cols, rows = len(xyz) + misses, 1
     head = [str(cols), str(rows), " ".join(map(repr, T[:3, 3].tolist()))]
     head += [" ".join(map(repr, T[:3, k].tolist())) for k in range(3)]
-    head += [" ".join(map(repr, row)) for row in T.T.tolist()]  # row-vector layout, as PTX writes it
+    head += [
+        " ".join(map(repr, row)) for row in T.T.tolist()
+    ]  # row-vector layout, as PTX writes it
     extra = " 10 20 30" if rgb else ""
-    lines = [f"{x!r} {y!r} {z!r} {i!r}{extra}" for (x, y, z), i in zip(xyz.tolist(), intensity.tolist())]
+    lines = [
+        f"{x!r} {y!r} {z!r} {i!r}{extra}" for (x, y, z), i in zip(xyz.tolist(), intensity.tolist())
+    ]
     lines[1:1] = [f"0 0 0 0.5{extra}"] * misses
     return "\n".join(head + lines) + "\n"
 
 
 def write_xyz(path, xyz, intensity, *, sep=" ", header=""):
     rows = "".join(
-        f"{x!r}{sep}{y!r}{sep}{z!r}{sep}{i!r}\n" for (x, y, z), i in zip(xyz.tolist(), intensity.tolist())
+        f"{x!r}{sep}{y!r}{sep}{z!r}{sep}{i!r}\n"
+        for (x, y, z), i in zip(xyz.tolist(), intensity.tolist())
     )
     path.write_text(header + rows)
 
