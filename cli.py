@@ -628,20 +628,13 @@ def simulate_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--force", action="store_true", help="replace OUT if it is not empty")
 
     def body(args: argparse.Namespace) -> int:
-        import signal
-
         from rig.errors import RigError
         from rig.sim import simulate
 
         formats = [f.strip() for f in args.formats.split(",") if f.strip()]
         if args.seed < 0:
             raise RigError(f"--seed must be a non-negative integer, got {args.seed}")
-
-        # a `kill` should clean up like Ctrl-C: the temporary folder goes, OUT is untouched
-        def terminate(signum, frame):
-            raise KeyboardInterrupt
-
-        previous = signal.signal(signal.SIGTERM, terminate)
+        # `_run` turns SIGTERM into KeyboardInterrupt: the temporary folder goes, OUT is untouched
         progress, done = _simulate_progress()
         try:
             result = simulate(
@@ -656,7 +649,6 @@ def simulate_main(argv: Sequence[str] | None = None) -> int:
             )
         finally:
             done()
-            signal.signal(signal.SIGTERM, previous)
         _print_simulate_summary(result)
         return 0
 

@@ -179,7 +179,7 @@ def _metal(s: Surface, m: RoadMarkings):
 
 
 def _sign(s: Surface, m: RoadMarkings):
-    # a white sign face with a blue border band: retro-reflective sheeting
+    # a blue sign face of retro-reflective sheeting (Livox reflectivity above 150)
     return _const((0.1, 0.25, 0.65), len(s.points)) * s.tint, np.full(
         len(s.points), 0.9, np.float32
     )

@@ -36,15 +36,6 @@ class Part:
     def n_faces(self) -> int:
         return len(self.faces)
 
-    def to_trimesh(self) -> trimesh.Trimesh:
-        """The part as a trimesh (for viewing or export), faces coloured by object tint."""
-        colors = np.clip(self.tints[self.face_object] * 255, 0, 255).astype(np.uint8)
-        mesh = trimesh.Trimesh(self.vertices, self.faces, process=False)
-        mesh.visual.face_colors = np.concatenate(
-            [colors, np.full((len(colors), 1), 255, np.uint8)], axis=1
-        )
-        return mesh
-
 
 class PartBuilder:
     """Accumulates triangles of one material, object by object."""

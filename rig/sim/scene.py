@@ -101,7 +101,7 @@ class Scene:
     sun: np.ndarray  # (3,) unit vector towards the sun, world frame
     obstacles: np.ndarray  # (M, 4)
     movers: tuple[Mover, ...] = ()
-    far_objects: tuple[dict, ...] = field(default=())  # what stands beyond the street, for truth
+    far_objects: tuple[dict, ...] = field(default=())  # kind, x, y, height beyond the street
 
     @property
     def n_triangles(self) -> int:

@@ -122,16 +122,23 @@ def simulate(
         raise RigError(f"time_sync must be 'ptp' or 'gps', got {time_sync!r}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise RigError(f"seed must be a non-negative integer, got {seed!r}")
-    out = Path(out_dir)
+    # normalised, so that "." or "a/.." name a folder with a parent to put the temporary beside
+    out = Path(os.path.abspath(out_dir))
+    if not out.name:
+        raise RigError(f"{out_dir}: cannot simulate into the file system's root")
     if out.exists() and not out.is_dir():
         raise RigError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise RigError(f"{out}: folder is not empty (use --force to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    created = _make_parents(out)
     _remove_stale_partials(out)
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
+    try:
+        tmp.mkdir()
+    except OSError as err:
+        _remove_created(created)
+        raise RigError(f"{out}: cannot create the folder ({err.strerror})") from None
     try:
         stages, counts = _simulate_into(
             tmp, p, int(seed), formats, bayer, time_sync, progress or _noop
@@ -141,8 +148,34 @@ def simulate(
         os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        _remove_created(created)
         raise
     return SimulationResult(out, p.name, int(seed), stages, counts)
+
+
+def _make_parents(out: Path) -> Path | None:
+    """Create OUT's missing parent folders; returns the topmost one created (None if all were
+    there), for removal when the run fails. RigError if a parent is a file or not writable."""
+    missing = [a for a in out.parents if not a.exists()]
+    blocking = [a for a in out.parents if a.exists() and not a.is_dir()]
+    if blocking:
+        raise RigError(f"{out}: cannot create the folder, {blocking[-1]} is not a folder")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RigError(f"{out}: cannot create the folder ({err.strerror})") from None
+    return missing[-1] if missing else None
+
+
+def _remove_created(top: Path | None) -> None:
+    """Remove the parent folders `_make_parents` created (only while they are still empty)."""
+    if top is None:
+        return
+    for d in [*sorted((p for p in top.rglob("*") if p.is_dir()), reverse=True), top]:
+        try:
+            d.rmdir()
+        except OSError:
+            return
 
 
 def _remove_stale_partials(out: Path) -> None:
@@ -170,7 +203,8 @@ def start_time_ns(seed: int) -> int:
 
 def camera_intrinsics(rng: np.random.Generator, scale: float) -> Intrinsics:
     """The FLIR camera (1536 x 1024, 41.3 degrees wide, square pixels, mild barrel distortion),
-    as calibrated, resized by `scale`."""
+    as calibrated, resized by `scale`. Square pixels on a 3:2 sensor make it 28.2 degrees high:
+    the 41.3 x 31.3 often quoted for this lens is a 4:3 sensor's and cannot hold at 1536 x 1024."""
     f = FULL_WIDTH / (2.0 * np.tan(np.radians(HFOV_DEG) / 2.0)) * rng.uniform(0.995, 1.005)
     k = Intrinsics(
         FULL_WIDTH,

@@ -245,9 +245,12 @@ def stream(
         R_wl, p_wl = lidar_poses(traj, setup.T_vehicle_lidar, t_pts)
         xyz, refl, tag = measure(model, caster, scene, R_wl, p_wl, dirs_l, t_pts, rng)
         samples = cartesian_samples(2, xyz, refl, tag)
-        # the PTP servo nudges the clock now and then by one step of 1480 ns
+        # the PTP servo nudges the clock now and then by one step of 1480 ns (drawn in GPS mode
+        # too, so that both modes measure the same points; PPS-disciplined stamps are not nudged)
         servo = np.where(rng.random(len(pk)) < 0.01, rng.choice([-1480, 1480], len(pk)), 0)
         servo[1:][servo[:-1] != 0] = 0  # one nudge at a time: spacing stays within +-1480 ns
+        if setup.timestamp_type != TimestampType.PTP:
+            servo[:] = 0
         stamps = _raw_stamps(t_pkt + servo, setup.timestamp_type)
         rows = encode_packets(
             2, samples, stamps, status=status, timestamp_type=setup.timestamp_type

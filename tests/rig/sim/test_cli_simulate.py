@@ -28,6 +28,12 @@ def test_refusals_exit_2_with_one_line(tmp_path, capsys):
     assert "formats" in capsys.readouterr().err
     assert cli.simulate_main([str(tmp_path / "new"), "--seed", "-3"]) == 2
     assert not (tmp_path / "new").exists()
+    capsys.readouterr()
+    # OUT below a file: one line naming OUT, not a traceback
+    assert cli.simulate_main([str(busy / "x" / "cap"), "--preset", "tiny"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("lead-simulate: error:") and "not a folder" in err and "\n" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["busy"]
 
 
 @pytest.mark.slow

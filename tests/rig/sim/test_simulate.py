@@ -194,3 +194,46 @@ def test_leftovers_of_a_killed_run_are_removed(tmp_path):
     (stale / "half.pcap").write_bytes(b"x")
     simulate(tmp_path / "cap", MICRO, 0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cap"]
+
+
+def test_an_output_folder_that_cannot_be_made_is_refused_up_front(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(RigError, match=r"cannot create the folder, .*file is not a folder"):
+        simulate(tmp_path / "file" / "sub" / "cap", MICRO, 0)
+    with pytest.raises(RigError, match="root"):
+        simulate("/", MICRO, 0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_an_interrupted_run_removes_the_parent_folders_it_made(tmp_path):
+    def stop(stage, done, total):
+        if stage == "lidar":
+            raise KeyboardInterrupt
+
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        simulate(tmp_path / "kept" / "new" / "deeper" / "cap", MICRO, 0, progress=stop)
+    assert [p.name for p in tmp_path.rglob("*")] == ["kept"]
+
+
+def test_gps_stamps_are_not_nudged_by_a_ptp_servo():
+    from rig.livox import decode_datagrams
+    from rig.sim import build_world
+    from rig.sim.tele15 import LidarSetup, Tele15Model, stream
+
+    w = build_world(MICRO, 0)
+    spacing = {}
+    for ts in (TimestampType.PTP, TimestampType.GPS):
+        setup = LidarSetup(
+            Tele15Model(), w.T_vehicle_lidar, w.traj.t0_ns, w.traj.t0_ns + 400_000_000,
+            w.traj.t0_ns - 10**11, int(ts), 0, chunk_packets=1000,
+        )  # fmt: skip
+        rows = next(stream(setup, w.caster, w.scene, w.traj, np.random.default_rng(5))).point_rows
+        n, size = rows.shape
+        batch = decode_datagrams(rows.reshape(-1), np.arange(n) * size, np.full(n, size))
+        spacing[ts] = np.diff(batch.packets["timestamp_ns"])
+    # PTP: now and then one servo step of 1480 ns; GPS (microsecond stamps): 399 or 400 us only
+    assert set(np.unique(spacing[TimestampType.PTP]).tolist()) == {
+        399_360 - 1480, 399_360, 399_360 + 1480,
+    }  # fmt: skip
+    assert set(np.unique(spacing[TimestampType.GPS]).tolist()) <= {399_000, 400_000}
