@@ -624,23 +624,26 @@ class Summary:
         self.tags += tag_counts(pts.tag)
         if n_valid < n:
             self.tags -= np.bincount(pts.tag[~valid], minlength=256)
-        # No-return slots are (0, 0, 0): they add nothing to the sums, 0 to r^2 (only its minimum
-        # needs `valid`), and NaN (0 / 0) to the ratios, which fmin / fmax skip. Selecting the valid
-        # rows first would copy every chunk.
-        x, y, z = pts.xyz.T
+        # Contiguous x, y, z rows reduce several times faster than strided columns. No-return
+        # slots are (0, 0, 0): they add nothing to the sums, and as NaN the fmin / fmax
+        # reductions skip them (masked `where=` reductions are slow).
+        c = np.ascontiguousarray(pts.xyz.T)
         # float64 sums: float32 ones would make the mean depend on how the file is chunked.
-        self.xyz_sum += [float(np.add.reduce(c, dtype=np.float64)) for c in (x, y, z)]
+        self.xyz_sum += np.add.reduce(c, axis=1, dtype=np.float64).tolist()
+        if n_valid < n:
+            c[:, ~valid] = np.nan
+        lo, hi = np.fmin.reduce(c, axis=1).tolist(), np.fmax.reduce(c, axis=1).tolist()
+        for extent, a, b in zip(self.extent, lo, hi):
+            _extend(extent, a, b)
+        x, y, z = c
         rho2 = x * x
         rho2 += y * y
         r2 = rho2 + z * z
-        _extend(self.r2, float(np.min(r2, where=valid, initial=math.inf)), float(r2.max()))
-        for extent, c in zip(self.extent, (x, y, z)):
-            lo = float(np.min(c, where=valid, initial=math.inf))
-            _extend(extent, lo, float(np.max(c, where=valid, initial=-math.inf)))
+        _extend(self.r2, float(np.fmin.reduce(r2)), float(np.fmax.reduce(r2)))
         with np.errstate(divide="ignore", invalid="ignore"):
             el = z / np.sqrt(rho2)
             _extend(self.el_ratio, float(np.fmin.reduce(el)), float(np.fmax.reduce(el)))
-            if float(np.min(x, where=valid, initial=math.inf)) > 0.0:
+            if lo[0] > 0.0:
                 ratio = y / x
                 _extend(self.az_ratio, float(np.fmin.reduce(ratio)), float(np.fmax.reduce(ratio)))
             else:
