@@ -1044,3 +1044,145 @@ def _build_summary(summary) -> None:
         console.print(f"... and {len(summary.failures) - 20} more failures")
     # Paths are printed unwrapped so they can be copied (and grepped) whole.
     console.print(f"card: {summary.out / 'card.md'}", soft_wrap=True, markup=False)
+
+
+# --- lead-calibrate ------------------------------------------------------------------------------
+
+
+def calibrate_main(argv: Sequence[str] | None = None) -> int:
+    """lead-calibrate CAPTURE [--json] [--config FILE] [--dump-config] [--station NAME ...]
+    [--refine-extrinsic]"""
+    parser = _parser(
+        "lead-calibrate",
+        "Align every TLS station of a capture: the Tele-15 points of the station's window\n"
+        "(accumulated; deskewed with KISS-ICP odometry where the vehicle moved) are registered\n"
+        "to its scan by coarse-to-fine point-to-plane ICP from rig.yaml's guess (global FPFH +\n"
+        "RANSAC registration where that fails), then judged: fitness, inlier RMSE, overlap and\n"
+        "the conditioning of the point-to-plane system. Writes CAPTURE/calibration.yaml (a\n"
+        "rejected station gets its verdict, never a transform) and CAPTURE/qa/*.png (the scan\n"
+        "over a camera frame, residual histograms). Exit status: 0 when every station is\n"
+        "accepted, 1 when one is rejected, 2 on bad input (nothing written).",
+    )
+    parser.add_argument("capture", nargs="?", metavar="CAPTURE", help="capture folder (rig.yaml)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON only")
+    parser.add_argument("--config", help="YAML file of settings (see --dump-config)")
+    parser.add_argument(
+        "--dump-config", action="store_true", help="print the resolved config as YAML and exit"
+    )
+    parser.add_argument(
+        "--station", action="append", metavar="NAME", help="calibrate only this station (repeat)"
+    )
+    parser.add_argument(
+        "--refine-extrinsic",
+        action="store_true",
+        help="refine T_cam_lidar from the accepted stations' frames (edge alignment); applied "
+        "only when it raises the score enough",
+    )
+    _add_version(parser)
+    return _run(_calibrate, parser, argv)
+
+
+def _calibrate_config(path):
+    from pathlib import Path
+
+    import yaml
+
+    from dataset.calibrate import config_from_dict
+    from dataset.errors import CalibrationFileError
+
+    if path is None:
+        return config_from_dict(None)
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except yaml.YAMLError as err:
+        raise CalibrationFileError(
+            f"{path}: not valid YAML ({' '.join(str(err).split())})"
+        ) from None
+    except UnicodeDecodeError:
+        raise CalibrationFileError(f"{path}: not a text file") from None
+    return config_from_dict({} if data is None else data, str(path))
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    import yaml
+
+    from dataset.calibrate import calibrate, config_dict, summary, write_outputs
+
+    cfg = _calibrate_config(args.config)
+    if args.dump_config:
+        print(yaml.safe_dump(config_dict(cfg), sort_keys=False), end="")
+        return 0
+    if args.capture is None:
+        from rig.capture import CaptureError
+
+        raise CaptureError("a CAPTURE folder is required (see --help)")
+    progress, stop = _calibrate_progress(quiet=args.json)
+    try:
+        run = calibrate(
+            args.capture,
+            cfg,
+            stations=args.station,
+            refine_extrinsic=args.refine_extrinsic,
+            progress=progress,
+        )
+        paths = write_outputs(run, created_by=f"lead-calibrate {_version()}")
+    finally:
+        stop()
+    report = summary(run)
+    if args.json:
+        _print_json(report)
+    else:
+        _print_calibrate_summary(report, paths)
+    return 0 if run.all_accepted else 1
+
+
+def _calibrate_progress(quiet: bool):
+    """(callback(station, step), stop): a rich spinner line per step on stderr."""
+    from rich.console import Console
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    console = Console(stderr=True, quiet=quiet)
+    bar = Progress(
+        SpinnerColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,  # the summary (or the one-line error) follows it
+    )
+    task = bar.add_task("starting", total=None)
+    bar.start()
+
+    def update(station: str, step: str) -> None:
+        where = "" if station == "*" else f"{station}: "
+        bar.update(task, description=f"{where}{step}")
+
+    return update, bar.stop
+
+
+def _print_calibrate_summary(report: dict, paths) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    table = Table(title=f"lead-calibrate {report['capture']}")
+    for col in ("station", "verdict", "method", "fitness", "RMSE mm", "overlap", "condition"):
+        table.add_column(
+            col, justify="left" if col in ("station", "verdict", "method") else "right"
+        )
+    for s in report["stations"]:
+        rmse = "-" if s["inlier_rmse_m"] is None else f"{s['inlier_rmse_m'] * 1000:.1f}"
+        table.add_row(
+            s["name"], s["verdict"], s["method"], f"{s['fitness']:.3f}", rmse,
+            f"{s['overlap']:.3f}", f"{s['condition']:.1e}",
+        )  # fmt: skip
+    console.print(table)
+    for s in report["stations"]:
+        if s["verdict"] != "accepted":
+            console.print(f"rejected {s['name']}: {s['reason']}", soft_wrap=True, markup=False)
+    refinement = report.get("extrinsic_refinement")
+    if refinement:
+        console.print(
+            f"T_cam_lidar refinement: {refinement['reason']}", soft_wrap=True, markup=False
+        )
+    for p in paths:
+        console.print(f"wrote {p}", soft_wrap=True, markup=False)

@@ -25,5 +25,6 @@ class CalibrationFileError(DatasetError):
     """A calibration.yaml (or calibrate config) that does not follow its schema."""
 
 
-class CaptureError(DatasetError):
-    """A capture folder whose contents (stations, recordings, frames) cannot be calibrated."""
+class StationError(DatasetError):
+    """A capture's station that cannot be calibrated: no station, no LiDAR data in its window,
+    no still interval where one was asked for."""

@@ -1,0 +1,157 @@
+"""`CAPTURE/calibration.yaml`, the output of `lead-calibrate`: its strict schema, its writer
+(atomic: a temporary file renamed at the end) and its reader.
+
+    version: 1
+    capture: <folder name>
+    created_by: lead-calibrate <version>
+    intrinsics: {width, height, fx, fy, cx, cy, dist}      the camera it used
+    T_cam_lidar: 4x4                                       the extrinsic it used (refined or not)
+    extrinsic_refinement: null | {...}                     --refine-extrinsic's report
+    stations:
+      ScanPos001:                                          by the station's name in rig.yaml
+        verdict: accepted | rejected
+        reason: ...                                        why (the checks that failed)
+        T_lidar_tls: 4x4 | null                            null unless accepted
+        method: initial | global | none
+        quality: {...}                                     fitness, RMSE, overlap, conditioning
+        accumulation: {...}                                how the MEMS cloud was gathered
+    config: {...}                                          the resolved lead-calibrate config
+
+A rejected station never carries a transform: whoever reads the file cannot use it as if it
+were good. Transforms follow `rig.geometry` (`T_lidar_tls` maps scan points into the LiDAR
+frame at the station).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from dataset.errors import CalibrationFileError
+from rig.capture import FlowListDumper, IntrinsicsSpec, Matrix4, Name, validation_message
+from rig.recording import OutputFile
+
+CALIBRATION_FILE = "calibration.yaml"
+SCHEMA_VERSION = 1
+
+Vector3 = list[float]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class QualityEntry(_Strict):
+    """The figures of `dataset.registration.Quality` (lengths in metres, angles in degrees)."""
+
+    fitness: float
+    inlier_rmse_m: float | None  # None: no correspondence at all
+    overlap: float
+    condition: float  # smallest / largest eigenvalue of the point-to-plane system
+    weak_direction: str
+    std_translation_m: Vector3 | None = Field(default=None, min_length=3, max_length=3)
+    std_rotation_deg: Vector3 | None = Field(default=None, min_length=3, max_length=3)
+    settled_m: float | None
+    settled_deg: float | None
+    correspondences: int
+
+
+class AccumulationEntry(_Strict):
+    method: Literal["static", "odometry"]
+    window_ns: list[int] = Field(min_length=2, max_length=2)
+    points: int
+    sweeps: int
+    moved_m: float
+
+
+class StationEntry(_Strict):
+    verdict: Literal["accepted", "rejected"]
+    reason: str
+    T_lidar_tls: Matrix4 | None = None
+    method: Literal["initial", "global", "none"]
+    scan: str
+    scan_points: int
+    quality: QualityEntry
+    accumulation: AccumulationEntry
+    seconds: float
+
+    @model_validator(mode="after")
+    def _transform_only_when_accepted(self) -> StationEntry:
+        if (self.verdict == "accepted") != (self.T_lidar_tls is not None):
+            raise ValueError("T_lidar_tls must be given exactly when the verdict is accepted")
+        return self
+
+
+class RefinementEntry(_Strict):
+    """--refine-extrinsic: a targetless refinement of T_cam_lidar and whether it was applied."""
+
+    method: str
+    applied: bool
+    reason: str
+    score_before: float
+    score_after: float
+    frames: int
+    delta_rotation_deg: float  # the refinement's rotation, angle
+    delta_translation_m: float
+    std_rotation_deg: Vector3 = Field(min_length=3, max_length=3)  # about the camera axes
+    std_translation_m: Vector3 = Field(min_length=3, max_length=3)
+    T_cam_lidar_before: Matrix4
+    T_cam_lidar_refined: Matrix4
+
+
+class CalibrationFile(_Strict):
+    version: Literal[1] = SCHEMA_VERSION
+    capture: str
+    created_by: str
+    intrinsics: IntrinsicsSpec
+    T_cam_lidar: Matrix4
+    extrinsic_refinement: RefinementEntry | None = None
+    stations: dict[Name, StationEntry]
+    config: dict
+
+
+def dump(calibration: CalibrationFile) -> str:
+    body = yaml.dump(
+        calibration.model_dump(mode="python"), Dumper=FlowListDumper, sort_keys=False, width=100
+    )
+    return "# lead-calibrate output (schema version 1): see dataset/calibration_file.py\n" + body
+
+
+def save(calibration: CalibrationFile, folder: str | os.PathLike) -> Path:
+    """Write `folder/calibration.yaml` atomically; the text is validated before it is written."""
+    path = Path(folder) / CALIBRATION_FILE
+    text = dump(calibration)
+    parse(text, str(path))
+    with OutputFile(path) as out:
+        out.file.write(text.encode("utf-8"))
+    return path
+
+
+def parse(text: str, source: str = CALIBRATION_FILE) -> CalibrationFile:
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise CalibrationFileError(f"{source}: not valid YAML: {err}") from None
+    if not isinstance(data, dict):
+        raise CalibrationFileError(f"{source}: expected a mapping, got {type(data).__name__}")
+    try:
+        return CalibrationFile.model_validate(data)
+    except ValidationError as err:
+        raise CalibrationFileError(f"{source}: {validation_message(err)}") from None
+
+
+def load(path: str | os.PathLike) -> CalibrationFile:
+    """Read a calibration.yaml (the file, or the capture folder holding it)."""
+    p = Path(path)
+    p = p / CALIBRATION_FILE if p.is_dir() else p
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CalibrationFileError(f"{p}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise CalibrationFileError(f"{p}: cannot be read: {err}") from None
+    return parse(text, str(p))

@@ -1,0 +1,141 @@
+"""lead-calibrate end to end on a simulated capture: exit codes, --json, --dump-config/--config,
+and the bad inputs (corrupt scan, a scan of somewhere else, bad config) that must leave the
+capture untouched or carry a clear verdict."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import laspy
+import numpy as np
+import pytest
+import yaml
+
+from cli import calibrate_main
+from dataset import calibration_file as cf
+from rig.geometry import rotation_angle_deg, translation_error_m
+from rig.sim import load_truth
+from tests.dataset.sim_fixture import calib_capture, fresh_copy
+
+
+@pytest.fixture(scope="module")
+def original(tmp_path_factory):
+    return calib_capture(tmp_path_factory)
+
+
+@pytest.fixture
+def capture(original, tmp_path):
+    return fresh_copy(original, tmp_path / "capture")
+
+
+def _untouched(folder) -> bool:
+    return not (folder / "calibration.yaml").exists() and not (folder / "qa").exists()
+
+
+def test_help_is_instant_and_lists_the_flags():
+    out = subprocess.run(
+        [sys.executable, "-c", "import sys, cli; sys.exit(cli.calibrate_main(['--help']))"],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert out.returncode == 0
+    for flag in ("--json", "--config", "--dump-config", "--station", "--refine-extrinsic"):
+        assert flag in out.stdout
+    assert "open3d" not in subprocess.run(
+        [sys.executable, "-c", "import sys, cli; cli.calibrate_main; print(sorted(sys.modules))"],
+        capture_output=True, text=True, timeout=30,
+    ).stdout  # fmt: skip
+
+
+def test_calibrates_the_simulated_capture(capture, capsys):
+    assert calibrate_main([str(capture), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    truth = load_truth(capture)
+    assert report["accepted"] == 2 and report["rejected"] == 0
+    for st in report["stations"]:
+        T_true = np.array(truth.station(st["name"]).T_lidar_tls)
+        T = np.array(st["T_lidar_tls"])
+        assert rotation_angle_deg(T, T_true) < 0.01 and translation_error_m(T, T_true) < 0.005
+    doc = cf.load(capture)
+    assert all(e.verdict == "accepted" for e in doc.stations.values())
+    assert doc.stations["ScanPos001"].scan == "tls/ScanPos001.las"
+    assert len(list((capture / "qa").glob("*.png"))) == 4
+
+
+def test_dump_config_round_trips_through_config(capture, tmp_path, capsys):
+    assert calibrate_main(["--dump-config"]) == 0
+    text = capsys.readouterr().out
+    data = yaml.safe_load(text)
+    assert data["registration"]["global"]["seeds"] == [0, 1, 2]
+    data["qa"]["enabled"] = False
+    (tmp_path / "cfg.yaml").write_text(yaml.safe_dump(data))
+    assert calibrate_main([str(capture), "--config", str(tmp_path / "cfg.yaml"), "--station",
+                           "ScanPos001", "--json"]) == 0  # fmt: skip
+    assert [s["name"] for s in json.loads(capsys.readouterr().out)["stations"]] == ["ScanPos001"]
+    assert not (capture / "qa").exists()
+    assert cf.load(capture).config["qa"]["enabled"] is False
+
+
+def test_bad_config_is_a_one_line_error(capture, tmp_path, capsys):
+    (tmp_path / "bad.yaml").write_text("registration:\n  stagez: []\n")
+    assert calibrate_main([str(capture), "--config", str(tmp_path / "bad.yaml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "registration.stagez: unknown key" in err
+    (tmp_path / "broken.yaml").write_text("qa: [\n")
+    assert calibrate_main([str(capture), "--config", str(tmp_path / "broken.yaml")]) == 2
+    assert "not valid YAML" in capsys.readouterr().err
+    assert _untouched(capture)
+
+
+def test_corrupt_scan_is_an_error_and_writes_nothing(capture, capsys):
+    scan = capture / "tls" / "ScanPos002.las"
+    data = scan.read_bytes()
+    scan.unlink()  # hard-linked: replace, never edit in place
+    scan.write_bytes(data[: len(data) // 2])
+    assert calibrate_main([str(capture)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "ScanPos002.las: not a readable LAS/LAZ file" in err
+    assert _untouched(capture)
+
+
+def test_scan_of_somewhere_else_is_rejected(capture, capsys):
+    scan = capture / "tls" / "ScanPos002.las"
+    las = laspy.read(scan)
+    las.x = las.x + 500.0  # the same street, half a kilometre away: no overlap with the sweeps
+    scan.unlink()
+    las.write(scan)
+    assert calibrate_main([str(capture), "--station", "ScanPos002", "--json"]) == 1
+    st = json.loads(capsys.readouterr().out)["stations"][0]
+    assert st["verdict"] == "rejected" and st["reason"].startswith("no overlap")
+    entry = cf.load(capture).stations["ScanPos002"]
+    assert entry.verdict == "rejected" and entry.T_lidar_tls is None
+
+
+def test_unknown_station_and_missing_capture(capture, tmp_path, capsys):
+    assert calibrate_main([str(capture), "--station", "ScanPos009"]) == 2
+    assert "no station 'ScanPos009'" in capsys.readouterr().err
+    assert calibrate_main([str(tmp_path / "nowhere")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert calibrate_main([]) == 2
+    assert "a CAPTURE folder is required" in capsys.readouterr().err
+    assert _untouched(capture)
+
+
+def test_refine_extrinsic_fixes_a_rough_extrinsic(capture, capsys):
+    from rig.capture import load_rig, save_rig
+    from rig.geometry import make_T, rotation_from_axis_angle
+
+    truth = load_truth(capture)
+    T_true = np.array(truth.T_cam_lidar)
+    rough = make_T(rotation_from_axis_angle(np.radians([0.0, 1.5, 0.0]))) @ T_true
+    spec = load_rig(capture)
+    (capture / "rig.yaml").unlink()
+    save_rig(spec.model_copy(update={"T_cam_lidar": rough.tolist()}), capture)
+    assert calibrate_main([str(capture), "--refine-extrinsic", "--json"]) == 0
+    refinement = json.loads(capsys.readouterr().out)["extrinsic_refinement"]
+    assert refinement["applied"] and refinement["delta_rotation_deg"] > 1.0
+    doc = cf.load(capture)
+    assert doc.extrinsic_refinement.applied
+    np.testing.assert_array_equal(doc.extrinsic_refinement.T_cam_lidar_before, rough)
+    assert rotation_angle_deg(np.array(doc.T_cam_lidar), T_true) < 0.5
