@@ -16,3 +16,9 @@ step "2. Inspect the Tele-15 recording (pcap and LVX)"
 lead-inspect "$OUT/capture/lidar/tele15.pcap"
 lead-inspect "$OUT/capture/lidar/tele15.lvx" --json > "$OUT/inspect.json"
 echo "LVX summary written to $OUT/inspect.json"
+
+step "3. Calibrate: align each VZ-2000 scan to the accumulated Tele-15 sweeps (point-to-plane ICP)"
+# exit 1 means a station was rejected: the demo goes on and shows the verdicts
+lead-calibrate "$OUT/capture" || [ $? -eq 1 ]
+echo "QA pictures (the TLS over a camera frame, residual histograms): $OUT/capture/qa/"
+ls "$OUT/capture/qa/"

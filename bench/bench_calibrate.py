@@ -2,12 +2,19 @@
 single-scale Open3D point-to-plane ICP a user would write first, on the same simulated stations
 in one run.
 
-    .venv/bin/python bench/bench_calibrate.py [--seeds 101 102] [--preset demo]
-        [--starts 20] [--global-starts 10] [--big-points 10000000] [--out bench/out/calibrate]
+    .venv/bin/python bench/bench_calibrate.py [--seeds 101 102 103 104] [--preset full]
+        [--starts 20] [--global-starts 4] [--big-points 10000000] [--out bench/out/calibrate]
+    # the global fallback on ten seeds (one start each), on the cheaper demo preset:
+    .venv/bin/python bench/bench_calibrate.py --preset demo --seeds 101 102 103 104 105 106 \
+        107 108 109 110 --global-starts 10 --big-points 0
 
-Stations: the `demo` preset (or `full`) of held-out seeds (the tests use seed 0), with the camera
-shrunk to 1/16 of the sensor (the camera plays no part in the alignment; it dominates the time
-of a simulation). Captures are cached under --out.
+Stations: the `full` preset (dense VZ-2000 scans, 0.08 degree steps; or `demo`, 0.15 degrees)
+of held-out seeds (the tests use seed 0, the demo seed 7), with the camera shrunk to 1/16 of
+the sensor (the camera plays no part in the alignment; it dominates the time of a
+simulation). Captures are cached under --out (a `full` one takes about 3 minutes to simulate).
+On `demo` the scans are too sparse for 5 mm everywhere: where the Tele-15 sees the street's
+facades only at grazing angles, the lateral translation is weakly constrained and ends a few
+mm off (the conditioning figure in the verdict shows it).
 
 Measured, for both methods on the same inputs:
   1. accuracy from rig.yaml's guess (the preset's 0.5 m / 2 degree error): rotation (degrees)
@@ -29,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import time
 from pathlib import Path
 
@@ -111,14 +119,17 @@ def errors(T, T_true) -> tuple[float, float]:
 
 
 def starts(stations, n: int, trans_m: float, rot_deg: float, seed: int):
-    """n (station, start pose) pairs, round robin over the stations."""
+    """n (station, start pose) pairs spread evenly over the stations (in seed order: with
+    --global-starts 10 and ten seeds, one start per seed)."""
     from rig.geometry import random_perturbation
 
     rng = np.random.default_rng(seed)
-    return [
-        (st, st.T_true @ random_perturbation(rng, trans_m, rot_deg))
-        for st in (stations[i % len(stations)] for i in range(n))
-    ]
+    picks = (
+        [stations[(i * len(stations)) // n] for i in range(n)]
+        if n <= len(stations)
+        else [stations[i % len(stations)] for i in range(n)]
+    )
+    return [(st, st.T_true @ random_perturbation(rng, trans_m, rot_deg)) for st in picks]
 
 
 def run_both(cases):
@@ -171,23 +182,23 @@ def time_big(station: Station, n: int, out: Path):
     t = time.perf_counter()
     scan = read_tls(path)
     t_read = time.perf_counter() - t
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     T, a = ours(station.mems, scan.points, station.T_init)
-    t_ours = time.perf_counter() - t
+    t_ours, cpu_ours = time.perf_counter() - t, time.process_time() - c
     e = errors(T, station.T_true)
     t = time.perf_counter()
     plain_icp(station.mems, scan.points, station.T_init)
     t_plain = time.perf_counter() - t
     path.unlink()
-    return len(scan), t_read, t_ours, t_plain, e, a
+    return len(scan), t_read, t_ours, cpu_ours, t_plain, e, a
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[101, 102])
-    parser.add_argument("--preset", choices=["demo", "full"], default="demo")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104])
+    parser.add_argument("--preset", choices=["demo", "full"], default="full")
     parser.add_argument("--starts", type=int, default=20)
-    parser.add_argument("--global-starts", type=int, default=10)
+    parser.add_argument("--global-starts", type=int, default=4)
     parser.add_argument("--big-points", type=int, default=10_000_000)
     parser.add_argument("--out", type=Path, default=Path("bench/out/calibrate"))
     args = parser.parse_args()
@@ -204,14 +215,17 @@ def main() -> None:
     wide = run_both(starts(stations, args.starts, 2.0, 10.0, seed=1))
     print(f"4. global fallback from 10 m / 30 deg, {args.global_starts} starts:")
     far = run_both(starts(stations, args.global_starts, 10.0, 30.0, seed=2))
-    print(f"5. a {args.big_points:,}-point scan:")
-    n, t_read, t_ours, t_plain, e_big, a_big = time_big(stations[0], args.big_points, args.out)
+    big = None
+    if args.big_points:
+        print(f"5. a {args.big_points:,}-point scan:", flush=True)
+        big = time_big(stations[0], args.big_points, args.out)
 
     rot_o = np.array([e[0] for _, _, e, _, _, _ in guess])
     tr_o = np.array([e[1] for _, _, e, _, _, _ in guess]) * 1000
     rot_p = np.array([e[0] for *_, e, _ in guess])
     tr_p = np.array([e[1] for *_, e, _ in guess]) * 1000
     c_guess, c_wide, c_far = counts(guess), counts(wide), counts(far)
+    print(f"load average during the run (1, 5, 15 min): {os.getloadavg()}")
     t_o = np.median([r[3] for r in guess])
     t_p = np.median([r[5] for r in guess])
     line = "{:<46} {:>22} {:>22} {:>10}"
@@ -230,17 +244,14 @@ def main() -> None:
     print(
         line.format("time per station, median (s)", f"{t_o:.1f}", f"{t_p:.1f}", f"{t_p / t_o:.2f}")
     )
-    print(
-        line.format(
-            f"align a {n:,}-point scan (s)",
-            f"{t_ours:.1f}",
-            f"{t_plain:.1f}",
-            f"{t_plain / t_ours:.2f}",
-        )
-    )
-    print(line.format("  (its error: deg / mm; verdict)", f"{e_big[0]:.4f} / {e_big[1] * 1000:.2f}",
-                      "accepted" if a_big.accepted else a_big.reason[:20], ""))  # fmt: skip
-    print(line.format("read it from LAS (s)", f"{t_read:.1f}", "", ""))
+    if big is not None:
+        n, t_read, t_ours, cpu_ours, t_plain, e_big, a_big = big
+        print(line.format(f"align a {n:,}-point scan (s)", f"{t_ours:.1f}", f"{t_plain:.1f}",
+                          f"{t_plain / t_ours:.2f}"))  # fmt: skip
+        print(line.format("  (its CPU time, all threads (s))", f"{cpu_ours:.1f}", "", ""))
+        print(line.format("  (its error: deg / mm; verdict)", f"{e_big[0]:.4f} / {e_big[1] * 1000:.2f}",
+                          "accepted" if a_big.accepted else a_big.reason[:20], ""))  # fmt: skip
+        print(line.format("read it from LAS (s)", f"{t_read:.1f}", "", ""))
     print(f"\nconverged: within {TOL_DEG} deg and {TOL_M * 1000:.0f} mm of truth (ours: and accepted); "
           f"loose: within {LOOSE_DEG} deg and {LOOSE_M * 100:.0f} cm")  # fmt: skip
 

@@ -330,7 +330,7 @@ def qa_pictures(run: CalibrationRun) -> dict[str, np.ndarray]:
             state = "REJECTED (drawn at its rejected alignment)"
         lines = [
             f"{st.name}: {state}",
-            f"frame {Path(frames.frame(index).path).name}; TLS by depth",
+            f"frame {Path(frames.frame(index).path).name}; TLS by depth, white: its depth edges",
         ]
         out[f"{st.name}_overlay.png"] = caption(img, lines)
         out[f"{st.name}_residuals.png"] = residual_histogram(

@@ -43,10 +43,13 @@ def inverse_depth_image(
 
 
 def overlay(image: np.ndarray, intrinsics: Intrinsics, T_cam_tls: np.ndarray, tls_points: np.ndarray,
-            *, radius: int = 1, alpha: float = 0.85) -> np.ndarray:  # fmt: skip
+            *, radius: int = 1, alpha: float = 0.45, edge_step: float = 0.08) -> np.ndarray:  # fmt: skip
     """The TLS points (tls frame, metres) projected into `image` with `T_cam_tls` (4, 4),
-    coloured by inverse depth (near red, far blue), the nearest point winning each pixel;
-    `image` is (H, W, 3) RGB or (H, W) grey, uint8 or uint16."""
+    coloured by inverse depth (near red, far blue; blended with weight `alpha` so the image
+    shows through), the nearest point winning each pixel, and the scan's depth edges (a jump
+    of more than `edge_step` in relative inverse depth to a neighbour) drawn in white: on a
+    good calibration they lie on the image's object outlines. `image` is (H, W, 3) RGB or
+    (H, W) grey, uint8 or uint16."""
     base = _rgb8(image)
     inv = inverse_depth_image(intrinsics, transform_points(T_cam_tls, tls_points), radius)
     hit = inv > 0
@@ -56,7 +59,25 @@ def overlay(image: np.ndarray, intrinsics: Intrinsics, T_cam_tls: np.ndarray, tl
         level = np.clip((inv[hit] - lo) / max(hi - lo, 1e-9), 0, 1)
         colours = _turbo()[np.round(level * 255).astype(np.uint8)]
         out[hit] = np.round(alpha * colours + (1 - alpha) * base[hit]).astype(np.uint8)
+        out[depth_edges(inv, edge_step)] = 255
     return out
+
+
+def depth_edges(inv: np.ndarray, step: float) -> np.ndarray:
+    """(H, W) bool: pixels of `inv` (inverse depth, 0 = nothing) whose right or lower
+    neighbour, both valid, differs by more than `step` relative to the larger of the two:
+    the near side of each depth discontinuity (a scale-free test, so far facades and near
+    cars are judged alike)."""
+    edges = np.zeros(inv.shape, bool)
+    for a, b, ea, eb in (
+        (inv[:, :-1], inv[:, 1:], edges[:, :-1], edges[:, 1:]),
+        (inv[:-1], inv[1:], edges[:-1], edges[1:]),
+    ):
+        both = (a > 0) & (b > 0)
+        jump = both & (np.abs(a - b) > step * np.maximum(a, b))
+        ea |= jump & (a > b)  # mark the nearer pixel (larger inverse depth)
+        eb |= jump & (b >= a)
+    return edges
 
 
 def _rgb8(image: np.ndarray) -> np.ndarray:

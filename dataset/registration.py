@@ -2,6 +2,8 @@
 terrestrial scan (TARGET, tls frame), and the figures that say whether to trust the result.
 
 Steps (`align`):
+  0. the MEMS scene's own conditioning (its normals alone): a flat wall is rejected before any
+     ICP, whose point-to-plane steps are unconstrained (and diverge) along its free directions;
   1. crop the TLS to the region the MEMS points can reach from the initial guess;
   2. coarse-to-fine point-to-plane ICP (Open3D) with a Tukey kernel whose k follows the
      expected residual at each level; TLS normals (k nearest neighbours) oriented towards the
@@ -12,9 +14,13 @@ Steps (`align`):
      on to the fine levels, which run on the TLS near the coarse-aligned MEMS points only;
   3. quality: fitness, point-to-plane inlier RMSE, overlap, and the conditioning of the
      point-to-plane system at the solution (a flat wall leaves directions unconstrained);
-  4. where there is no initial guess or its result is rejected: global registration (FPFH
-     features + RANSAC) from several seeds and voxel sizes, each candidate refined by step 2,
-     the best one kept.
+  4. where there is no initial guess or its result is rejected, the global fallback: FPFH
+     features + RANSAC from several seeds and voxel sizes, and (with a guess) the guess itself
+     again from a wide rotation grid spanning `global.initial_error_deg`; each candidate is
+     refined by step 2 and judged, poses beyond the guess's stated error are dropped, and
+     accepted candidates that disagree make the station ambiguous (rejected). On the
+     simulated streets RANSAC's poses rarely land near the truth (the facades repeat); the
+     wide grid around the guess is what converges from 10 m / 30 degrees there.
 
 Open3D returns `T_target_source` = `T_tls_lidar`; results carry `T_lidar_tls` (maps tls points
 into the lidar frame, the calibration's convention, see `rig.geometry`).
@@ -77,9 +83,10 @@ DEFAULT_STAGES: tuple[IcpStage, ...] = (
     # fine, on the TLS near the MEMS points
     _stage(0.25, 1.0, "point_to_plane", 0.25, 30),
     _stage(0.12, 0.5, "point_to_plane", 0.12, 30),
-    # last: k = 3 x the combined noise (2 cm MEMS, 5 mm TLS) ~ 6 cm; a short search radius
-    # keeps each MEMS point on the TLS surface it belongs to (longer ones bias the result)
-    _stage(0.05, 0.15, "point_to_plane", 0.06, 60),
+    # last: k = 2 x the combined noise (2 cm MEMS, 5 mm TLS) ~ 4 cm (6 cm let mixed edge
+    # correspondences bias a demo station by 5 mm, 3 cm loses rotation precision); a short
+    # search radius keeps each MEMS point on the TLS surface it belongs to
+    _stage(0.05, 0.15, "point_to_plane", 0.04, 60),
 )
 
 
@@ -167,6 +174,10 @@ class RegistrationConfig(BaseModel):
     min_points: int = Field(default=200, ge=10)
     # the MEMS scene's own conditioning is checked on its normals at this voxel size
     scene_voxel_m: float = Field(default=0.25, gt=0)
+    # MEMS points per pyramid level at most (an even random subset beyond): an accumulated
+    # static window holds far more points than the TLS has near them at the fine levels, and
+    # ICP's cost grows with the source while its precision stops improving long before
+    max_source_points: int | None = Field(default=100_000, ge=1000)
 
     @model_validator(mode="after")
     def _coarse_to_fine(self) -> RegistrationConfig:
@@ -273,6 +284,18 @@ def _voxel_chain(points: np.ndarray, voxels) -> dict[float, object]:
         cloud = cloud.voxel_down_sample(voxel)
         clouds[voxel] = cloud
     return clouds
+
+
+def _capped(clouds: dict[float, object], cap: int | None) -> dict[float, object]:
+    """Each cloud reduced to at most `cap` points, a fixed-seed random subset (reproducible)."""
+    out = {}
+    for voxel, cloud in clouds.items():
+        n = len(cloud.points)
+        if cap is not None and n > cap:
+            keep = np.sort(np.random.default_rng(0).choice(n, cap, replace=False))
+            cloud = cloud.select_by_index(keep.tolist())
+        out[voxel] = cloud
+    return out
 
 
 def _with_normals(cloud, voxel: float, cfg: RegistrationConfig):
@@ -406,25 +429,27 @@ def _rotation_grid(n: int, step_deg: float) -> np.ndarray:
 
 def _coarse(broad_levels: dict, coarse, bound: _Bound, cfg: RegistrationConfig) -> np.ndarray:
     """The coarse stages from each rotation of the grid around bound.T0 (rotating the MEMS
-    points about the lidar origin); the best solution by fitness among those that stay in the
-    bound, or the one from bound.T0 itself when none does (the verdict then says so)."""
+    points about the lidar origin): all but the last coarse stage run per rotation, the best
+    result by fitness among those that stay in the bound (or the one from bound.T0 itself
+    when none does: the verdict then says so) goes through the last coarse stage."""
     import open3d as o3d
 
     if not coarse:
         return bound.T0
-    last = broad_levels[coarse[-1].voxel_m]
+    per_start, rest = (coarse[:-1], coarse[-1:]) if len(coarse) > 1 else (coarse, ())
+    level = broad_levels[per_start[-1].voxel_m]
     best, best_fitness, first = None, -1.0, None
     for R in _rotation_grid(bound.grid, cfg.rotation_grid_spread * bound.error_deg):
-        T = _run_stages(broad_levels, coarse, bound.T0 @ make_T(R))
+        T = _run_stages(broad_levels, per_start, bound.T0 @ make_T(R))
         first = T if first is None else first
         if not bound.holds(T):
             continue
         fitness = o3d.pipelines.registration.evaluate_registration(
-            last.source, last.target, last.voxel_m, T
+            level.source, level.target, level.voxel_m, T
         ).fitness
         if fitness > best_fitness:
             best, best_fitness = T, fitness
-    return first if best is None else best
+    return _run_stages(broad_levels, rest, first if best is None else best)
 
 
 def coarse_to_fine(source: dict, broad_levels: dict, broad: np.ndarray, bound: _Bound, cfg):
@@ -436,8 +461,11 @@ def coarse_to_fine(source: dict, broad_levels: dict, broad: np.ndarray, bound: _
     if not fine:
         return T, broad_levels
     radius = cfg.tight_crop_factor * fine[0].max_distance_m
-    src = np.asarray(source[max(source)].points)
-    tight = near(broad, transform_points(T, src), radius)
+    src = transform_points(T, np.asarray(source[max(source)].points))
+    # a box first (cheap on a 10 M-point scan), then the voxel test on what is left
+    lo, hi = src.min(axis=0) - radius, src.max(axis=0) + radius
+    boxed = broad[np.all((broad >= lo) & (broad <= hi), axis=1)]
+    tight = near(boxed, src, radius)
     if len(tight) < cfg.min_points:
         tight = broad  # the coarse stages slid off (a degenerate scene): judge it on all
     fine_levels = _levels(source, tight, fine, cfg)
@@ -531,8 +559,8 @@ def overlap(
 
 
 def _settle(level: _Level, stage: IcpStage, T_tls_lidar: np.ndarray) -> tuple[float, float]:
-    """How far (m, deg) ten more iterations of the last stage move the solution."""
-    T2 = np.asarray(_icp_stage(level, stage, T_tls_lidar, iterations=10).transformation)
+    """How far (m, deg) five more iterations of the last stage move the solution."""
+    T2 = np.asarray(_icp_stage(level, stage, T_tls_lidar, iterations=5).transformation)
     delta = invert(T_tls_lidar) @ T2
     cos = np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
     return float(np.linalg.norm(delta[:3, 3])), float(np.degrees(np.arccos(cos)))
@@ -752,7 +780,7 @@ def _align(source_lidar, target_tls, T_lidar_tls_init, cfg: RegistrationConfig) 
     start = time.perf_counter()
     source = _valid(source_lidar, "MEMS source", cfg.min_points)
     target = _valid(target_tls, "TLS target", cfg.min_points)
-    pyramid = _voxel_chain(source, [s.voxel_m for s in cfg.stages])
+    pyramid = _capped(_voxel_chain(source, [s.voxel_m for s in cfg.stages]), cfg.max_source_points)
     scene = scene_conditioning(pyramid, cfg)
     if scene.ratio < cfg.quality.min_condition:
         # no registration can be trusted on such a scene: say so rather than guess
