@@ -139,3 +139,45 @@ def test_refine_extrinsic_fixes_a_rough_extrinsic(capture, capsys):
     assert doc.extrinsic_refinement.applied
     np.testing.assert_array_equal(doc.extrinsic_refinement.T_cam_lidar_before, rough)
     assert rotation_angle_deg(np.array(doc.T_cam_lidar), T_true) < 0.5
+
+
+def _flatten_to_a_wall(capture, x_mm: int = 15_000) -> None:
+    """Rewrite the capture's Tele-15 pcap so that every point lies on one wall facing the
+    sensor (x = x_mm in the lidar frame; y, z kept inside the 15 degree cone), timestamps and
+    everything else unchanged, and replace ScanPos001's scan by the same wall (tls frame)."""
+    from rig.pcap import PcapReader, PcapWriter
+
+    rng = np.random.default_rng(3)
+    pcap = capture / "lidar" / "tele15.pcap"
+    with PcapWriter(capture / "lidar" / "wall.pcap") as writer:
+        for chunk in PcapReader(pcap).datagram_chunks():
+            buf = chunk.buf.copy()
+            points = chunk.offsets[buf[chunk.offsets + 9] == 2]  # data type 2: 96 x 14 bytes
+            starts = (points[:, None] + 18 + 14 * np.arange(96)[None]).ravel()
+            yz = rng.uniform(-0.12, 0.12, (len(starts), 2)) * x_mm
+            xyz = np.column_stack([np.full(len(starts), x_mm), yz]).astype("<i4")
+            buf[starts[:, None] + np.arange(12)[None]] = xyz.view(np.uint8).reshape(-1, 12)
+            writer.write_datagrams(buf, chunk.offsets, chunk.lengths, chunk.capture_ns)
+    pcap.unlink()
+    (capture / "lidar" / "wall.pcap").rename(pcap)
+    T_tls_lidar = np.linalg.inv(np.array(load_truth(capture).station("ScanPos001").T_lidar_tls))
+    y, z = np.meshgrid(np.linspace(-8, 8, 400), np.linspace(-4, 4, 200))
+    wall = np.column_stack([np.full(y.size, x_mm / 1000), y.ravel(), z.ravel(), np.ones(y.size)])
+    xyz = (wall @ T_tls_lidar.T)[:, :3]
+    scan = capture / "tls" / "ScanPos001.las"
+    las = laspy.read(scan)
+    header = laspy.LasHeader(point_format=las.header.point_format, version=las.header.version)
+    header.scales, header.offsets = [0.001] * 3, np.floor(xyz.min(axis=0))
+    out = laspy.LasData(header)
+    out.x, out.y, out.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    scan.unlink()
+    out.write(scan)
+
+
+def test_flat_wall_scene_is_rejected_as_degenerate(capture, capsys):
+    _flatten_to_a_wall(capture)
+    assert calibrate_main([str(capture), "--station", "ScanPos001", "--json"]) == 1
+    st = json.loads(capsys.readouterr().out)["stations"][0]
+    assert st["verdict"] == "rejected" and st["reason"].startswith("degenerate geometry")
+    entry = cf.load(capture).stations["ScanPos001"]
+    assert entry.verdict == "rejected" and entry.T_lidar_tls is None
