@@ -1,22 +1,39 @@
 """Dataset build rate with 1 and 2 workers on a simulated capture, and the ground truth's
-figures against the simulator's true depth (same run).
+figures against the simulator's true depth on held-out seeds, with exact and calibrated poses.
 
-    .venv/bin/python bench/bench_build.py [--preset tiny] [--seed 7] [--capture DIR] [--keep DIR]
+    .venv/bin/python bench/bench_build.py [--preset demo] [--seeds 11,12,13] [--cache DIR]
+        [--capture DIR ...] [--poses exact,calibrated] [--no-rate] [--workers 2] [--keep DIR]
+        [--config BUILD.yaml]
 
-Simulates a capture of a held-out seed (or takes --capture), builds the dataset twice from
-scratch (1 worker, then 2 workers of the process pool), prints samples/s of each and the ratio,
-then scores every test sample's ground truth against truth/depth (mean relative error, share of
-leaks off by > 5 %, coverage within 300 m; targets < 0.5 %, <= 0.5 %, >= 70 %).
-
-Calibration: CAPTURE/calibration.yaml when present (lead-calibrate's output); otherwise the
-simulator's exact poses from truth/truth.yaml, which then scores the renderer alone (the line
-says which). The build keeps the camera's distortion (undistort: false) so that the maps line
-up with truth/depth pixel for pixel.
+Captures: --capture folders as given, else one simulated capture per seed of --seeds (held-out
+seeds: tests and the demo use 0, 1, 5 and 7), simulated into --cache (reused when there).
+Rate: the first capture is built twice from scratch (1 worker, then 2 workers of the process
+pool); prints samples/s of each and the ratio (target >= 1.7x).
+Ground truth: every station frame of every capture is made by `dataset.build.
+ground_truth_stages` (the build's own steps) and scored against truth/depth (mean relative
+error, share of leaks off by > 5 %, coverage of the pixels with a true depth within 300 m;
+targets < 0.5 %, <= 0.5 %, >= 70 %), per capture and pooled, once per pose source:
+  exact       the simulator's poses (truth/truth.yaml): the renderer alone;
+  calibrated  CAPTURE/calibration.yaml, written by `lead-calibrate CAPTURE` (a capture
+              without one is reported and skipped): the whole pipeline;
+  registered  calibration.yaml's T_lidar_tls with the true camera (intrinsics, T_cam_lidar):
+              the scans' registration alone, without the camera extrinsic's error.
+Then where the missing coverage goes, as shares of the seen pixels (each pixel counted once,
+in this order): moving objects in the camera frame; never seen by the scanner (its range image
+shows something nearer in that direction: its shadows); refused by the renderer (near a depth
+step of the true depth, or elsewhere); dropped by the scanner-shadow check (seen_through); by
+the MEMS-disagreement check; by the camera motion check.
+The build keeps the camera's distortion (undistort: false) so that the maps line up with
+truth/depth pixel for pixel.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
+import math
+import multiprocessing
+import os
 import shutil
 import sys
 import tempfile
@@ -27,15 +44,19 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dataset import store
+from dataset import render as rd
 from dataset.build import (
     CALIBRATION_FILE,
     BuildConfig,
     CaptureCalibration,
     StationCalibration,
     build_dataset,
+    ground_truth_stages,
+    load_calibration,
+    plan_capture,
 )
-from dataset.render import score_ground_truth
+
+STEPS = ("rendered", "seen_through", "dynamic", "motion")
 
 
 def truth_calibration(capture: Path) -> CaptureCalibration:
@@ -53,58 +74,241 @@ def truth_calibration(capture: Path) -> CaptureCalibration:
     )
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--capture", help="an existing simulated capture instead of simulating one")
-    ap.add_argument("--keep", help="keep the datasets under this folder")
-    args = ap.parse_args()
-    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_build_"))
-    work.mkdir(parents=True, exist_ok=True)
+def _captures(args) -> list[Path]:
     if args.capture:
-        capture = Path(args.capture)
-    else:
-        from rig.sim import simulate
+        return [Path(c) for c in args.capture]
+    from rig.sim import simulate
 
-        capture = work / f"sim_{args.preset}_{args.seed}"
-        t = time.perf_counter()
-        simulate(capture, args.preset, args.seed, force=True)
-        print(f"simulated {args.preset} seed {args.seed} in {time.perf_counter() - t:.1f} s")
+    cache = Path(args.cache)
+    out = []
+    for seed in (int(s) for s in args.seeds.split(",")):
+        cap = cache / f"{args.preset}_{seed}"
+        if not (cap / "rig.yaml").is_file():
+            t = time.perf_counter()
+            simulate(cap, args.preset, seed, force=True)
+            print(f"simulated {args.preset} seed {seed} in {time.perf_counter() - t:.1f} s")
+        out.append(cap)
+    return out
+
+
+def _stages(task, cfg: BuildConfig) -> tuple[str, dict[str, np.ndarray]]:
+    stages = ground_truth_stages(task, cfg)
+    return task.frame_name, {k: stages[k] for k in STEPS}
+
+
+class _ScannerView:
+    """Which 3D points (scanner frame) the scanner saw: its nearest range per direction cell
+    (one cell = its angular step) is not nearer than the point in any of the 3 x 3 cells."""
+
+    def __init__(self, points: np.ndarray) -> None:
+        self.step = rd.estimate_angular_step(points)
+        r, az, el = rd._spherical(points)
+        self.el0 = float(el.min())
+        self.n_el = math.ceil((float(el.max()) - self.el0) / self.step) + 1
+        self.n_az = math.ceil(2 * math.pi / self.step)
+        ranges = np.full(self.n_el * self.n_az, np.inf, np.float32)
+        np.minimum.at(ranges, self._cell(az, el, 0, 0), r.astype(np.float32))
+        self.ranges = ranges
+
+    def _cell(self, az, el, de: int, da: int) -> np.ndarray:
+        ia = (((az + math.pi) / self.step).astype(np.int64) + da) % self.n_az
+        ie = np.clip(np.floor((el - self.el0) / self.step).astype(np.int64) + de, 0, self.n_el - 1)
+        return ie * self.n_az + ia
+
+    def saw(self, points: np.ndarray) -> np.ndarray:
+        r, az, el = rd._spherical(points)
+        seen = np.zeros(r.shape, bool)
+        for de in (-1, 0, 1):
+            for da in (-1, 0, 1):
+                wall = self.ranges[self._cell(az, el, de, da)]
+                seen |= np.isfinite(wall) & (wall >= r * 0.98 - 0.1)
+        return seen
+
+
+def _breakdown(capture: Path, frame: str, stages: dict, task, views: dict) -> dict[str, int]:
+    """Counts of the seen pixels of one frame by where they end up (see the module text)."""
+    import cv2
+
+    from rig.camera import unproject_pixels
+    from rig.geometry import invert, transform_points
+
+    truth = np.load(capture / "truth" / "depth" / f"{frame}.npy")
+    moving = cv2.imread(str(capture / "truth" / "moving" / f"{frame}.png"), -1) > 0
+    seen = (truth > 0) & (truth <= 300.0)
+    rows, cols = np.nonzero(seen)
+    xy = unproject_pixels(task.intrinsics, np.column_stack([cols, rows]).astype(np.float64))
+    z = truth[rows, cols].astype(np.float64)
+    st = task.station
+    T_true = views["truth"].stations[st.name].T_lidar_tls
+    T_cam_tls = views["truth"].T_cam_lidar @ T_true
+    if st.scan not in views:
+        from dataset.tls import read_tls
+
+        views[st.scan] = _ScannerView(read_tls(st.scan).points)
+    scanned = np.zeros(seen.shape, bool)
+    pts = transform_points(invert(T_cam_tls), np.column_stack([xy * z[:, None], z]))
+    scanned[rows, cols] = views[st.scan].saw(pts)
+    from scipy import ndimage
+
+    near = ndimage.minimum_filter(np.where(truth > 0, truth, np.inf), size=5)
+    far = ndimage.maximum_filter(truth, size=5)
+    step = far > near * 1.05
+    left = seen.copy()
+    out = {"seen": int(seen.sum()), "valid": int((seen & (stages["motion"] > 0)).sum())}
+    left &= stages["motion"] == 0
+
+    def take(name: str, mask: np.ndarray) -> None:
+        nonlocal left
+        out[name] = int((left & mask).sum())
+        left &= ~mask
+
+    take("moving object in the camera frame", moving)
+    take("never seen by the scanner (its shadows)", ~scanned)
+    refused = stages["rendered"] == 0
+    take("refused by the renderer, near a depth step", refused & step)
+    take("refused by the renderer, elsewhere", refused)
+    take("dropped by seen_through (scanner shadow on the ray)", stages["seen_through"] == 0)
+    take("dropped by the MEMS-disagreement check", stages["dynamic"] == 0)
+    take("dropped by the camera motion check", stages["motion"] == 0)
+    out["other"] = int(left.sum())
+    return out
+
+
+def _score_captures(captures, poses: str, workers: int, cfg: BuildConfig) -> None:
+    pooled_gt, pooled_truth, counts = [], [], {}
+    views: dict = {}
+    for cap in captures:
+        if poses == "exact":
+            calib = truth_calibration(cap)
+        else:
+            if not (cap / CALIBRATION_FILE).is_file():
+                print(f"  {cap.name}: no {CALIBRATION_FILE} (run: lead-calibrate {cap}): skipped")
+                continue
+            calib = load_calibration(cap)
+            if poses == "registered":  # the scans' registration alone, with the true camera
+                exact = truth_calibration(cap)
+                stations = {
+                    n: StationCalibration(n, st.T_lidar_tls, st.accepted, st.verdict)
+                    for n, st in calib.stations.items()
+                }
+                calib = CaptureCalibration(exact.intrinsics, exact.T_cam_lidar, stations)
+        views["truth"] = truth_calibration(cap)
+        views = {k: v for k, v in views.items() if k == "truth"}  # one capture's scans at a time
+        tasks = [t for t in plan_capture(cap, cfg, calib).tasks() if t.station is not None]
+        if not tasks:
+            print(f"  {cap.name}: no test samples (no accepted station)")
+            continue
+        t0 = time.perf_counter()
+        by_frame = {t.frame_name: t for t in tasks}
+        ctx = multiprocessing.get_context("spawn")
+        with cf.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            results = list(pool.map(_stages, tasks, [cfg] * len(tasks)))
+        gts, truths = [], []
+        for frame, stages in results:
+            gts.append(stages["motion"])
+            truths.append(np.load(cap / "truth" / "depth" / f"{frame}.npy"))
+            for k, v in _breakdown(cap, frame, stages, by_frame[frame], views).items():
+                counts[k] = counts.get(k, 0) + v
+        score = rd.score_ground_truth(np.concatenate(gts), np.concatenate(truths))
+        per_station = {}
+        for (frame, _), g, tr in zip(results, gts, truths):
+            per_station.setdefault(by_frame[frame].station.name, []).append((g, tr))
+        stations = ", ".join(
+            f"{name} {rd.score_ground_truth(*map(np.concatenate, zip(*v))).coverage * 100:.1f} %"
+            for name, v in sorted(per_station.items())
+        )
+        pooled_gt += gts
+        pooled_truth += truths
+        print(
+            f"  {cap.name}: {len(gts)} frames in {time.perf_counter() - t0:.0f} s: rel error "
+            f"{score.mean_rel_error * 100:.3f} %, leaks {score.leak_fraction * 100:.3f} %, "
+            f"coverage {score.coverage * 100:.1f} % ({stations}) -> "
+            f"{'PASS' if score.passes() else 'FAIL'}"
+        )
+    if not pooled_gt:
+        return
+    score = rd.score_ground_truth(np.concatenate(pooled_gt), np.concatenate(pooled_truth))
+    print(
+        f"  all {len(pooled_gt)} frames: mean relative error {score.mean_rel_error * 100:.3f} % "
+        f"(target < 0.5 %), leaks > 5 %: {score.leak_fraction * 100:.3f} % (<= 0.5 %), "
+        f"coverage within 300 m: {score.coverage * 100:.1f} % (>= 70 %) -> "
+        f"{'PASS' if score.passes() else 'FAIL'}"
+    )
+    seen = counts.pop("seen")
+    print(f"  where the seen pixels go ({seen} pixels):")
+    for name, n in counts.items():
+        print(f"    {name:55s} {n * 100 / seen:6.2f} %")
+
+
+def _rate(capture: Path, work: Path, base: BuildConfig) -> None:
     has_file = (capture / CALIBRATION_FILE).is_file()
     calibrations = None if has_file else {str(capture): truth_calibration(capture)}
-    print(f"calibration: {'calibration.yaml' if has_file else 'truth.yaml (exact poses)'}")
-
-    rates = {}
+    print(
+        f"build rate on {capture.name}, calibration: "
+        f"{'calibration.yaml' if has_file else 'truth.yaml (exact poses)'}"
+    )
+    rates, per_sample = {}, {}
     for workers in (1, 2):
         out = work / f"ds_{workers}w"
         shutil.rmtree(out, ignore_errors=True)
-        cfg = BuildConfig(workers=workers, undistort=False)
+        cfg = base.model_copy(update={"workers": workers})
+        t_cpu, t_child = time.process_time(), _children_cpu()
         s = build_dataset(out, captures=[str(capture)], cfg=cfg, calibrations=calibrations)
         rates[workers] = s.samples_per_s
+        cpu = time.process_time() - t_cpu + _children_cpu() - t_child
+        per_sample[workers] = cpu / max(s.built, 1)
         print(
-            f"{workers} worker(s): {s.built} samples ({s.splits}) in {s.seconds:.1f} s = "
-            f"{s.samples_per_s:.2f} samples/s, {s.failed} failed"
+            f"  {workers} worker(s): {s.built} samples ({s.splits}) in {s.seconds:.1f} s = "
+            f"{s.samples_per_s:.2f} samples/s, {s.failed} failed; CPU {cpu:.1f} s in all "
+            f"(parent and workers) = {per_sample[workers] * 1e3:.0f} ms per sample"
         )
-    print(f"scaling 2 workers / 1 worker: {rates[2] / rates[1]:.2f}x")
-
-    reader = store.DatasetReader(work / "ds_2w", "test")
-    gts, truths = [], []
-    for r in reader.records:
-        gts.append(store.read_depth(reader.root / r.gt))
-        truths.append(np.load(capture / "truth" / "depth" / f"{r.source.frame}.npy"))
-    if not gts:
-        print("no test samples: no ground-truth figures")
-        return
-    score = score_ground_truth(np.concatenate(gts), np.concatenate(truths))
+    print(f"  scaling 2 workers / 1 worker: {rates[2] / rates[1]:.2f}x (target >= 1.7x)")
+    # On a shared machine the wall-clock ratio says how many free cores there were; the CPU per
+    # sample says what the pool itself costs (equal CPU per sample: it scales with free cores).
     print(
-        f"ground truth vs true depth over {len(gts)} test frames: mean relative error "
-        f"{score.mean_rel_error * 100:.3f} % (target < 0.5 %), leaks > 5 %: "
-        f"{score.leak_fraction * 100:.3f} % (<= 0.5 %), coverage within 300 m: "
-        f"{score.coverage * 100:.1f} % (>= 70 %) -> {'PASS' if score.passes() else 'FAIL'}"
+        f"  CPU per sample 2 workers / 1 worker: {per_sample[2] / per_sample[1]:.2f} "
+        f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)"
     )
-    if not args.keep:
-        shutil.rmtree(work, ignore_errors=True)
+
+
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of the finished child processes (the pool's workers)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="demo")
+    ap.add_argument("--seeds", default="11,12,13", help="held-out seeds to simulate")
+    ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "lead_bench_captures"))
+    ap.add_argument("--capture", action="append", help="an existing capture (repeat)")
+    ap.add_argument("--poses", default="exact,calibrated", help="'' for none (rate only)")
+    ap.add_argument("--no-rate", action="store_true", help="skip the 1- and 2-worker builds")
+    ap.add_argument("--workers", type=int, default=2, help="processes scoring the frames")
+    ap.add_argument("--keep", help="keep the rate datasets under this folder")
+    ap.add_argument("--config", help="a BuildConfig YAML (lead-build-dataset --config)")
+    args = ap.parse_args()
+    cfg = BuildConfig()
+    if args.config:
+        import yaml
+
+        cfg = BuildConfig.model_validate(yaml.safe_load(Path(args.config).read_text()) or {})
+    cfg = cfg.model_copy(update={"undistort": False})
+    captures = _captures(args)
+    if not args.no_rate:
+        work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_build_"))
+        work.mkdir(parents=True, exist_ok=True)
+        _rate(captures[0], work, cfg)
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+    for poses in filter(None, args.poses.split(",")):
+        if poses not in ("exact", "calibrated", "registered"):
+            raise SystemExit(f"--poses: expected exact, calibrated, registered, got {poses!r}")
+        print(f"ground truth vs true depth, {poses} poses:")
+        _score_captures(captures, poses, args.workers, cfg)
 
 
 if __name__ == "__main__":

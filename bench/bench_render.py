@@ -5,7 +5,9 @@
 Points are spread over a frustum slightly wider than a 1536 x 1024 camera (41.3 x 31.3 degrees,
 the paper's FLIR camera) at 1-300 m, so ~85 % land in the image. Open3D runs with depth_scale=1
 and a large depth_max (its defaults clip at 3 m). Prints points/s of both, their ratio, and
-that the two depth images agree. Also times the full ground-truth renderer on the same points.
+that the two depth images agree, with the CPU time of each next to its wall time (on a
+shared machine the wall time includes waiting for a core). Also times the full ground-truth
+renderer on the same points.
 """
 
 from __future__ import annotations
@@ -32,13 +34,25 @@ def _points(n: int, intr: Intrinsics, rng: np.random.Generator) -> np.ndarray:
     return np.stack([x, y, z], axis=1).astype(np.float32)
 
 
+_CPU: dict[int, float] = {}  # best CPU seconds of each timed function (by id)
+
+
 def _best(fn, repeat: int) -> tuple[float, object]:
+    """Best wall time of `repeat` runs (and the output); the best CPU time goes to _CPU."""
     best, out = np.inf, None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         best = min(best, time.perf_counter() - t)
+        _CPU[id(fn)] = min(_CPU.get(id(fn), np.inf), time.process_time() - c)
     return best, out
+
+
+def _cpu(fn, n: int) -> str:
+    """CPU time and rate of a timed function: differs from the wall figure when the machine is
+    shared (wall > CPU) or the function runs threads (CPU > wall)."""
+    c = _CPU[id(fn)]
+    return f"(CPU {c * 1e3:.1f} ms = {n / c / 1e6:.1f} M points/s)"
 
 
 def main() -> None:
@@ -49,15 +63,27 @@ def main() -> None:
     intr = Intrinsics.from_fov(1536, 1024, 41.3, 31.3)
     pts = _points(args.points, intr, np.random.default_rng(0))
 
-    t_ours, ours = _best(lambda: zbuffer(intr, pts, z_min=0.01, z_max=1e4), args.repeat)
-    rate_ours = args.points / t_ours
-    print(f"dataset.render.zbuffer:   {t_ours * 1e3:8.1f} ms  {rate_ours / 1e6:7.1f} M points/s")
+    n = args.points
+
+    def ours_fn():
+        return zbuffer(intr, pts, z_min=0.01, z_max=1e4)
+
+    t_ours, ours = _best(ours_fn, args.repeat)
+    rate_ours = n / t_ours
+    print(
+        f"dataset.render.zbuffer:   {t_ours * 1e3:8.1f} ms  {rate_ours / 1e6:7.1f} M points/s "
+        f"{_cpu(ours_fn, n)}"
+    )
 
     intr_d = Intrinsics(*intr.size, intr.fx, intr.fy, intr.cx, intr.cy, (-0.1, 0.03, 0, 0, 0))
-    t_dist, _ = _best(lambda: zbuffer(intr_d, pts, z_min=0.01, z_max=1e4), args.repeat)
+
+    def dist_fn():
+        return zbuffer(intr_d, pts, z_min=0.01, z_max=1e4)
+
+    t_dist, _ = _best(dist_fn, args.repeat)
     print(
-        f"  with distortion:        {t_dist * 1e3:8.1f} ms  "
-        f"{args.points / t_dist / 1e6:7.1f} M points/s"
+        f"  with distortion:        {t_dist * 1e3:8.1f} ms  {n / t_dist / 1e6:7.1f} M points/s "
+        f"{_cpu(dist_fn, n)}"
     )
 
     try:
@@ -76,8 +102,11 @@ def main() -> None:
         return np.asarray(img.as_tensor().numpy())[..., 0]
 
     t_o3d, theirs = _best(o3d_render, args.repeat)
-    rate_o3d = args.points / t_o3d
-    print(f"open3d project_to_depth_image: {t_o3d * 1e3:8.1f} ms  {rate_o3d / 1e6:7.1f} M points/s")
+    rate_o3d = n / t_o3d
+    print(
+        f"open3d project_to_depth_image: {t_o3d * 1e3:8.1f} ms  {rate_o3d / 1e6:7.1f} M points/s "
+        f"{_cpu(o3d_render, n)}"
+    )
     print(f"ratio (ours / open3d): {rate_ours / rate_o3d:.2f}x")
     both = (ours > 0) & (theirs > 0)
     agree = np.mean(np.abs(ours[both] - theirs[both]) <= 1e-3 * ours[both])

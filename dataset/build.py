@@ -95,6 +95,13 @@ class GroundTruthConfig(_Strict):
     dynamic_rel_tolerance: float = Field(0.05, ge=0)  # MEMS vs TLS disagreement
     dynamic_abs_tolerance_m: float = Field(0.3, ge=0)
     dynamic_dilate_px: int = Field(6, ge=0)
+    # Drop what the station's still camera saw move: in the frame itself, and the scan points
+    # taken (LAS gps_time) while their pixel saw motion; without point times, any pixel
+    # where something moved during the station's frames (see `dataset.render.motion_masks`).
+    motion_mask: bool = True
+    motion_abs_threshold: float = Field(12.0, ge=0)  # 8-bit levels
+    motion_rel_threshold: float = Field(0.08, ge=0)
+    motion_dilate_px: int = Field(4, ge=0)
 
 
 class SplitConfig(_Strict):
@@ -195,10 +202,16 @@ class FrameRef:
 
 @dataclass(frozen=True)
 class StationRef:
+    """An accepted station: its scan, `T_lidar_tls` (4, 4), and the camera frames of its
+    window (source paths, Bayer pattern), which show what moved during the scan."""
+
     name: str
     scan: str
     T_lidar_tls: np.ndarray
     verdict: str = ""
+    frames: tuple[str, ...] = ()
+    frame_times_ns: tuple[int, ...] = ()  # of `frames`, LiDAR clock
+    bayer: str | None = None
 
 
 @dataclass(frozen=True)
@@ -335,17 +348,58 @@ class _Scan:
     spacing: np.ndarray  # (N,) float32 metres
     view: rd.ScanView
     step_rad: float
+    times_ns: np.ndarray | None  # (N,) int64 capture times, Unix ns (UTC), or None
+
+
+GPS_EPOCH_UNIX_S = 315_964_800  # 1980-01-06T00:00:00Z
+# GPS - UTC (s) from each leap second on (Unix seconds of the UTC instant it took effect).
+_GPS_LEAPS = ((1_136_073_600, 14), (1_230_768_000, 15), (1_341_100_800, 16),
+              (1_435_708_800, 17), (1_483_228_800, 18))  # fmt: skip
+
+
+def adjusted_gps_to_unix_ns(gps_time: np.ndarray) -> np.ndarray:
+    """LAS "adjusted standard GPS time" (GPS seconds - 1e9, float64) to Unix ns (UTC), int64,
+    for instants from 2006 on (earlier ones take 2006's offset)."""
+    gps_s = np.asarray(gps_time, dtype=np.float64) + 1e9
+    unix_s = gps_s + GPS_EPOCH_UNIX_S
+    offset = np.full(unix_s.shape, _GPS_LEAPS[0][1], dtype=np.float64)
+    for since, leap in _GPS_LEAPS:
+        offset[unix_s - leap >= since] = leap
+    whole = np.floor(gps_s)
+    ns = np.round((gps_s - whole) * 1e9).astype(np.int64)
+    return (
+        whole.astype(np.int64) + GPS_EPOCH_UNIX_S - offset.astype(np.int64)
+    ) * 1_000_000_000 + ns
+
+
+def _scan_times(path: str, n_points: int) -> np.ndarray | None:
+    """Capture times (N,) Unix ns of a LAS/LAZ scan's points (its `gps_time`, when the file
+    declares adjusted standard GPS time), else None: other formats carry no standard time."""
+    if Path(path).suffix.lower() not in (".las", ".laz"):
+        return None
+    import laspy
+
+    try:
+        las = laspy.read(path)
+    except Exception:  # the scan itself was read: a time column that fails is just absent
+        return None
+    if "gps_time" not in las.point_format.dimension_names or len(las.points) != n_points:
+        return None
+    if las.header.global_encoding.gps_time_type != laspy.header.GpsTimeType.STANDARD:
+        return None  # GPS week seconds: the week is unknown
+    return adjusted_gps_to_unix_ns(np.asarray(las.gps_time))
 
 
 @functools.lru_cache(maxsize=2)
 def _load_scan(path: str, mtime_ns: int, step_deg: float | None) -> _Scan:
-    """A TLS scan with its point spacing and range image, cached per worker (one station's
-    frames reuse it)."""
+    """A TLS scan with its point spacing, range image and point times, cached per worker
+    (one station's frames reuse it)."""
     from dataset.tls import read_tls
 
     pts = read_tls(path).points
     step = math.radians(step_deg) if step_deg else rd.estimate_angular_step(pts)
-    return _Scan(pts, rd.tls_point_spacing(pts, step), rd.ScanView.of(pts, step), step)
+    times = _scan_times(path, len(pts))
+    return _Scan(pts, rd.tls_point_spacing(pts, step), rd.ScanView.of(pts, step), step, times)
 
 
 @functools.lru_cache(maxsize=2)
@@ -362,8 +416,12 @@ def _scan_in_camera(path: str, mtime_ns: int, step_deg: float | None, T_bytes: b
     return out
 
 
-def _station_ground_truth(task: LeadTask, partial: np.ndarray, g: GroundTruthConfig):
-    """Ground truth of a station frame: TLS render -> the scanner's shadows -> moving objects."""
+def _station_ground_truth(
+    task: LeadTask, partial: np.ndarray, g: GroundTruthConfig, stages: dict | None = None
+):
+    """Ground truth of a station frame: TLS render -> the scanner's shadows -> moving objects
+    (the live MEMS depth, then the station's camera frames). Returns (depth, quality flags);
+    `stages`, when given, receives the depth (H, W) after each step under the step's name."""
     st = task.station
     mtime = os.stat(st.scan).st_mtime_ns
     scan = _load_scan(st.scan, mtime, g.tls_angular_step_deg)
@@ -378,7 +436,9 @@ def _station_ground_truth(task: LeadTask, partial: np.ndarray, g: GroundTruthCon
         fit_max_offset=g.fit_max_offset, fit_min_fill=g.fit_min_fill, z_min=g.z_min_m,
         z_max=g.z_max_m,
     )  # fmt: skip
+    record = stages.__setitem__ if stages is not None else lambda *_: None
     gt = res.depth
+    record("rendered", gt)
     rendered = int((gt > 0).sum())
     unseen = 0
     if g.seen_through:
@@ -388,23 +448,107 @@ def _station_ground_truth(task: LeadTask, partial: np.ndarray, g: GroundTruthCon
                              step_factor=g.seen_through_step)  # fmt: skip
         unseen = int(((gt > 0) & ~ok).sum())
         gt = np.where(ok, gt, np.float32(0.0))
+    record("seen_through", gt)
     moving = rd.dynamic_mask(
         partial, gt, rel_tolerance=g.dynamic_rel_tolerance,
         abs_tolerance_m=g.dynamic_abs_tolerance_m, dilate_px=g.dynamic_dilate_px,
     )  # fmt: skip
     dynamic = int((moving & (gt > 0)).sum())
     gt = rd.invalidate(gt, moving)
+    record("dynamic", gt)
+    moved = 0
+    if g.motion_mask and task.frame.path in st.frames:
+        mask = _motion(task, scan, pts, gt, g)
+        moved = int((mask & (gt > 0)).sum())
+        gt = rd.invalidate(gt, mask)
+    record("motion", gt)
     flags = {
         "station": st.name,
         "station_verdict": st.verdict,
         "tls_points_in_view": res.n_points,
+        "tls_point_times": scan.times_ns is not None,
         "gt_rendered_pixels": rendered,
         "gt_unseen_pixels": unseen,
         "gt_dynamic_pixels": dynamic,
+        "gt_moved_pixels": moved,
         "gt_pixels": int((gt > 0).sum()),
         "gt_coverage": round(float((gt > 0).mean()), 6),
     }
     return gt, flags
+
+
+def ground_truth_stages(task: LeadTask, cfg: BuildConfig) -> dict[str, np.ndarray]:
+    """The ground truth of a station sample step by step, as the build makes it: (H, W)
+    float32 depth maps (metres, 0 = invalid) after "rendered" (the TLS render),
+    "seen_through" (the scanner's shadows), "dynamic" (the live MEMS check) and "motion" (the
+    station's camera frames; the sample's ground truth), and "partial" (the MEMS depth)."""
+    if task.station is None:
+        raise BuildError(f"{task.sample_id}: not a station sample, it has no ground truth")
+    p = cfg.partial
+    partial = rd.render_partial_depth(
+        task.intrinsics, task.points_lidar, task.T_cam_lidar, z_min=p.z_min_m, z_max=p.z_max_m,
+        visibility_kernel=p.visibility_kernel, visibility_threshold=p.visibility_threshold,
+    )  # fmt: skip
+    stages: dict[str, np.ndarray] = {"partial": partial}
+    _station_ground_truth(task, partial, cfg.ground_truth, stages)
+    return stages
+
+
+def _motion(task: LeadTask, scan: _Scan, pts_cam: np.ndarray, gt: np.ndarray, g) -> np.ndarray:
+    """Pixels (H, W) of a station frame that motion makes doubtful: what moves in this frame
+    (the scan shows the street behind it), and the scan points taken while the camera saw
+    something move at their pixel (the scan may hold the moving object itself). Without point
+    times every pixel where anything moved during the station's frames is doubtful."""
+    st = task.station
+    paths, times, moved = _station_motion(st.frames, st.frame_times_ns, st.bayer, task.raw_intrinsics,
+                                   task.intrinsics, g.motion_abs_threshold, g.motion_rel_threshold)  # fmt: skip
+    h, w = gt.shape
+    now = (
+        moved[paths.index(task.frame.path)] if task.frame.path in paths else np.zeros((h, w), bool)
+    )
+    if scan.times_ns is None:
+        held = moved.any(axis=0)
+    else:
+        pp = rd.project_to_pixels(task.intrinsics, pts_cam, z_min=g.z_min_m, z_max=g.z_max_m)
+        depth = gt.reshape(-1)[pp.pixel]
+        # The points that make the ground truth: on its surface, not the ones it hides.
+        on = (depth > 0) & (pp.z <= depth * np.float32(1.0 + g.occlusion_threshold))
+        clock = scan.times_ns[pp.source[on]]
+        held = rd.scanned_movers(pp.pixel[on], clock, times, moved)
+    out = now | held
+    if g.motion_dilate_px > 0 and out.any():
+        from scipy import ndimage
+
+        out = ndimage.binary_dilation(out, structure=rd._disk(int(g.motion_dilate_px)))
+    return out
+
+
+@functools.lru_cache(maxsize=2)
+def _station_motion(
+    frames: tuple[str, ...], frame_times_ns: tuple[int, ...], bayer: str | None,
+    raw: Intrinsics, intr: Intrinsics, abs_threshold: float, rel_threshold: float,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(paths of the frames read, their times (K,) int64 on the LiDAR clock, and their
+    `dataset.render.motion_masks` (K, H, W)) of a station's frames in the stored camera, cached per worker: a station's frames share it. A
+    frame that cannot be read is left out."""
+    from rig.camera import read_image, undistort_image
+
+    images, times, used = [], [], []
+    for path, t in zip(frames, frame_times_ns, strict=True):
+        try:
+            img = read_image(Path(path), bayer)
+        except (LeadError, OSError):
+            continue
+        if raw != intr:
+            img = undistort_image(img, raw, intr)
+        images.append(img)
+        times.append(t)
+        used.append(path)
+    if not images:
+        return (), np.zeros(0, np.int64), np.zeros((0, intr.height, intr.width), dtype=bool)
+    moved = rd.motion_masks(np.stack(images), abs_threshold=abs_threshold,
+                            rel_threshold=rel_threshold)  # fmt: skip
+    return tuple(used), np.asarray(times, dtype=np.int64), moved
 
 
 @functools.lru_cache(maxsize=8)
@@ -576,8 +720,10 @@ def plan_capture(
             notes.append(f"{name}: station {spec.name} rejected by calibration ({st.verdict})")
             continue
         ref = StationRef(
-            spec.name, str(cap.scan_path(spec.name)), np.asarray(st.T_lidar_tls), st.verdict
-        )
+            spec.name, str(cap.scan_path(spec.name)), np.asarray(st.T_lidar_tls), st.verdict,
+            tuple(str(frames.frame(int(i)).path) for i in np.flatnonzero(inside)),
+            tuple(int(t) for t in lidar_t[inside]), frames.bayer,
+        )  # fmt: skip
         for i in np.flatnonzero(inside):
             station_of[int(i)] = ref
     split_cfg = cfg.splits

@@ -22,8 +22,12 @@ Ground truth (`render_ground_truth`) is built in four steps:
    dropped), and agreement with the splat depth of its pixel.
 Then `seen_through` drops depths whose camera ray crosses space the scanner never saw (an
 unscanned surface, e.g. a car's flank facing only the camera, can hide what the scanner saw
-behind it), and `dynamic_mask` drops pixels where the live MEMS depth disagrees with the scan
-(objects that moved). `score_ground_truth` gives the three figures against a known truth.
+behind it), `dynamic_mask` drops pixels where the live MEMS depth disagrees with the scan
+(objects that moved), and, over the whole image (the Tele-15 covers only its centre),
+`motion_masks` / `scanned_movers` drop what the station's still camera saw move: what moves
+in the frame itself, and the scan points taken while something moved at their pixel (the scan
+holds that object wherever its columns caught it). `score_ground_truth` gives the three
+figures against a known truth.
 """
 
 from __future__ import annotations
@@ -89,45 +93,81 @@ class _Camera32:
                    dist, r2_max)  # fmt: skip
 
 
-def _project_chunk(cam: _Camera32, p: np.ndarray, z_min: float, z_max: float):
-    """Project a chunk (n, 3) float32: returns (u + 1.5, v + 1.5, z, index), float32 pixel
-    coordinates shifted by 1.5, the
-    depths, and the int32 flat pixel index `floor(v + 0.5) * width + floor(u + 0.5)`, which is
-    `width * height` (a spare slot) for points outside the image, the depth range, or the
-    distortion model's valid radius. Every step runs in place on float32 temporaries."""
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+def _series(r2: np.ndarray, coeffs) -> np.ndarray | np.float32:
+    """1 + r2 (c0 + r2 (c1 + r2 (...))) in float32, evaluated as written (Horner) but with the
+    products by zero left out: for finite r2 they add exactly 0, so the result is the same
+    bit for bit (the common 5-coefficient model has no rational part, and often no k3)."""
+    acc = coeffs[-1]
+    for c in (*coeffs[-2::-1], np.float32(1.0)):
+        acc = c + r2 * acc if isinstance(acc, np.ndarray) or acc != 0 else c
+    return acc
+
+
+def _distort(cam: _Camera32, xn: np.ndarray, yn: np.ndarray):
+    """OpenCV's distortion of normalised coordinates (n,) float32 (as `rig.camera.project`),
+    and whether each lies within the model's valid radius."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = cam.dist
+    r2 = xn * xn + yn * yn
+    inside = r2 <= cam.r2_max
+    radial = _series(r2, (k1, k2, k3))
+    den = _series(r2, (k4, k5, k6))
+    if isinstance(den, np.ndarray):
+        radial = radial / den
+    xd = xn * radial if isinstance(radial, np.ndarray) else xn.copy()
+    yd = yn * radial if isinstance(radial, np.ndarray) else yn.copy()
+    # Terms with a zero coefficient add (signed) zeros only: left out, same pixels.
+    two_xy = np.float32(2.0) * xn * yn if p1 or p2 else None
+    if p1:
+        xd += p1 * two_xy
+        yd += p1 * (r2 + np.float32(2.0) * yn * yn)
+    if p2:
+        xd += p2 * (r2 + np.float32(2.0) * xn * xn)
+        yd += p2 * two_xy
+    return xd, yd, inside
+
+
+def _shifted_uv(cam: _Camera32, p: np.ndarray, z_min: float, z_max: float):
+    """Project a chunk (n, 3) float32: (u + 1.5, v + 1.5, z), float32 pixel coordinates
+    shifted by 1.5 and the depths (contiguous). A point outside [z_min, z_max] or outside the
+    distortion model's valid radius gets a non-finite u (its pixel comes out invalid).
+
+    Operations and their order are those of `rig.camera.project` in float32; z is copied out
+    once (comparisons on strided columns are many times slower than on contiguous ones)."""
+    z = np.ascontiguousarray(p[:, 2])
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         inv = np.float32(1.0) / z
-        xn = x * inv
-        yn = y * inv
         ok = z >= np.float32(z_min)
         ok &= z <= np.float32(z_max)
+        inv /= ok  # x / 1 = x exactly; 1 / 0 = inf (or NaN) marks the point invalid
+        xn = p[:, 0] * inv
+        yn = p[:, 1] * inv
         if cam.dist:
-            k1, k2, p1, p2, k3, k4, k5, k6 = cam.dist
-            r2 = xn * xn + yn * yn
-            ok &= r2 <= cam.r2_max
-            radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-            two_xy = np.float32(2.0) * xn * yn
-            xd = xn * radial + p1 * two_xy + p2 * (r2 + np.float32(2.0) * xn * xn)
-            yd = yn * radial + p1 * (r2 + np.float32(2.0) * yn * yn) + p2 * two_xy
-            xn, yn = xd, yd
-        # Shifted coordinates u + 1.5: floor(u + 0.5) is then the truncation of the shifted
-        # value (>= 0 after the clip) minus 1, and pixels outside come out as -1 or >= width
-        # and fail the unsigned comparison below; NaN (z = 0) casts to INT_MIN and fails too.
+            xn, yn, inside = _distort(cam, xn, yn)
+            xn /= inside
         xn *= cam.fx
         xn += cam.cx + np.float32(1.5)
         yn *= cam.fy
         yn += cam.cy + np.float32(1.5)
-        u1, v1 = xn, yn
-        ui = np.clip(u1, 0, cam.width + 1).astype(np.int32)
-        vi = np.clip(v1, 0, cam.height + 1).astype(np.int32)
+    return xn, yn, z
+
+
+def _columns_rows(cam: _Camera32, u1: np.ndarray, v1: np.ndarray):
+    """Pixel column and row (n,) int32 `floor(u + 0.5)`, `floor(v + 0.5)` of shifted
+    coordinates, with `width` (column) or `height` (row) for points outside the image.
+
+    floor(u + 0.5) is the truncation of u + 1.5 minus 1 wherever u + 1.5 >= 0; below that (and
+    for NaN, inf and values past int32, which the cast turns into INT_MIN, or INT_MAX on some
+    CPUs) the result is negative or huge, i.e. out of range as an unsigned number, and the
+    unsigned minimum folds every out-of-range value onto the spare index. No branches."""
+    with np.errstate(invalid="ignore"):
+        ui = u1.astype(np.int32)
+        vi = v1.astype(np.int32)
     ui -= 1
     vi -= 1
-    ok &= ui.view(np.uint32) < cam.width
-    ok &= vi.view(np.uint32) < cam.height
-    vi *= cam.width
-    vi += ui
-    return u1, v1, z, np.where(ok, vi, cam.width * cam.height)
+    uu, vv = ui.view(np.uint32), vi.view(np.uint32)
+    np.minimum(uu, cam.width, out=uu)
+    np.minimum(vv, cam.height, out=vv)
+    return ui, vi
 
 
 def zbuffer(
@@ -143,21 +183,25 @@ def zbuffer(
     points_cam: (N, 3) metres, camera frame (float32 is used as is; other dtypes are converted).
     Returns (H, W) float32 z-depth, metres, 0 where no point lands. Points outside
     [z_min, z_max] or outside the image are ignored. Vectorised: per chunk one projection and one
-    `np.minimum.at` into a flat buffer (the out-of-image points go to a spare slot, so no
-    compaction pass is needed).
+    `np.minimum.at` into a flat buffer with a spare row and column, where the points outside go
+    (no compaction or select pass, which costs more than the scatter on random masks).
     """
     _check_range(z_min, z_max)
     pts = _as_points(points_cam, "zbuffer")
     cam = _Camera32.of(intrinsics)
-    hw = cam.width * cam.height
-    buf = np.full(hw + 1, np.inf, dtype=np.float32)
+    # One spare column and one spare row take the points outside the image: no select.
+    w1, h1 = cam.width + 1, cam.height + 1
+    buf = np.full(w1 * h1, np.inf, dtype=np.float32)
     step = max(int(chunk), 1)
     for s in range(0, pts.shape[0], step):
-        _, _, z, idx = _project_chunk(cam, pts[s : s + step], z_min, z_max)
-        np.minimum.at(buf, idx, z)
-    depth = buf[:hw]
+        u1, v1, z = _shifted_uv(cam, pts[s : s + step], z_min, z_max)
+        col, row = _columns_rows(cam, u1, v1)
+        row *= w1
+        row += col
+        np.minimum.at(buf, row, z)
+    depth = np.ascontiguousarray(buf.reshape(h1, w1)[: cam.height, : cam.width])
     depth[depth == np.inf] = 0.0
-    return depth.reshape(cam.height, cam.width)
+    return depth
 
 
 @dataclass(frozen=True)
@@ -189,13 +233,18 @@ def project_to_pixels(
     pts = _as_points(points_cam, "project_to_pixels")
     cam = _Camera32.of(intrinsics)
     parts = []
-    hw = cam.width * cam.height
     step = max(int(chunk), 1)
     for s in range(0, pts.shape[0], step):
-        u, v, z, idx = _project_chunk(cam, pts[s : s + step], z_min, z_max)
-        keep = np.flatnonzero(idx != hw)
+        u, v, z = _shifted_uv(cam, pts[s : s + step], z_min, z_max)
+        col, row = _columns_rows(cam, u, v)
+        inside = col != cam.width
+        inside &= row != cam.height
+        keep = np.flatnonzero(inside)
         shift = np.float32(1.5)
-        parts.append((u[keep] - shift, v[keep] - shift, z[keep], idx[keep], keep + s))
+        row, col = row[keep], col[keep]
+        row *= cam.width
+        row += col
+        parts.append((u[keep] - shift, v[keep] - shift, z[keep], row, keep + s))
     if not parts:
         e32, e64 = np.zeros(0, np.float32), np.zeros(0, np.int64)
         return PixelPoints(e32, e32, e32, np.zeros(0, np.int32), e64)
@@ -747,6 +796,87 @@ def dynamic_mask(
     if dilate_px > 0 and conflict.any():
         conflict = ndimage.binary_dilation(conflict, structure=_disk(int(dilate_px)))
     return conflict
+
+
+def motion_masks(
+    frames: np.ndarray,
+    *,
+    abs_threshold: float = 12.0,
+    rel_threshold: float = 0.08,
+    blur_px: int = 3,
+) -> np.ndarray:
+    """Where something moves in each of the camera frames of a station (the camera stood
+    still): the pixels where a frame departs from the frames' per-pixel median.
+
+    frames: (K, H, W) or (K, H, W, C) images of one station, 8-bit levels (uint16 is scaled
+    down). Each frame is scaled to the median by its own gain (exposure jitter) and box-blurred
+    over `blur_px` pixels (sensor noise); a pixel moves in a frame when it departs from the
+    median by more than max(abs_threshold, rel_threshold * median) in a channel. Returns
+    (K, H, W) bool; all False with fewer than three frames (no median to judge by).
+    """
+    f = np.asarray(frames)
+    if f.ndim not in (3, 4):
+        raise RenderError(f"motion_masks: expected frames (K, H, W[, C]), got shape {f.shape}")
+    scale = 255.0 / 65535.0 if f.dtype == np.uint16 else 1.0
+    f = f.astype(np.float32) * np.float32(scale)
+    if f.ndim == 3:
+        f = f[..., None]
+    moved = np.zeros(f.shape[:3], dtype=bool)
+    if f.shape[0] < 3:
+        return moved
+    if blur_px > 1:
+        f = ndimage.uniform_filter(f, size=(1, blur_px, blur_px, 1), mode="nearest")
+    med = np.median(f, axis=0)
+    lit = med > 20.0
+    limit = np.maximum(np.float32(abs_threshold), np.float32(rel_threshold) * med)
+    for k in range(f.shape[0]):
+        ratio = f[k][lit] / med[lit]
+        gain = np.float32(np.median(ratio)) if ratio.size else np.float32(1.0)
+        moved[k] = np.any(np.abs(f[k] / gain - med) > limit, axis=-1)
+    return moved
+
+
+def scanned_movers(
+    pixel: np.ndarray,
+    time_ns: np.ndarray,
+    frame_times_ns: np.ndarray,
+    moved: np.ndarray,
+    *,
+    slack_ns: int | None = None,
+) -> np.ndarray:
+    """Pixels whose scan points may lie on a moving object: the camera saw motion at the
+    point's pixel in a frame next to the instant the scanner took the point.
+
+    pixel: (M,) flat pixel index of the scan points that make the ground truth; time_ns: (M,)
+    their capture times on the camera frames' clock; frame_times_ns: (K,) increasing;
+    moved: (K, H, W) bool from `motion_masks`. A point counts against the two frames around
+    its time; a point taken more than `slack_ns` (default: the median frame interval) before
+    the first or after the last frame counts against all of them (nothing tells what was
+    there). Returns (H, W) bool.
+    """
+    k_frames, h, w = moved.shape
+    t = np.asarray(frame_times_ns, dtype=np.int64)
+    if t.shape != (k_frames,) or (k_frames > 1 and np.any(np.diff(t) <= 0)):
+        raise RenderError(
+            f"scanned_movers: expected {k_frames} increasing frame times, got shape {t.shape}"
+        )
+    out = np.zeros(h * w, dtype=bool)
+    if k_frames == 0 or pixel.size == 0:
+        return out.reshape(h, w)
+    flat = moved.reshape(k_frames, -1)
+    slack = int(np.median(np.diff(t))) if slack_ns is None and k_frames > 1 else int(slack_ns or 0)
+    tp = np.asarray(time_ns, dtype=np.int64)
+    pixel = np.asarray(pixel, dtype=np.int64)
+    inside = (tp >= t[0] - slack) & (tp <= t[-1] + slack)
+    idx = np.searchsorted(t, tp[inside])
+    after = np.minimum(idx, k_frames - 1)
+    before = np.clip(idx - 1, 0, k_frames - 1)
+    p_in = pixel[inside]
+    hit = flat[before, p_in] | flat[after, p_in]
+    out[p_in[hit]] = True
+    p_out = pixel[~inside]
+    out[p_out[flat.any(axis=0)[p_out]]] = True
+    return out.reshape(h, w)
 
 
 def invalidate(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:

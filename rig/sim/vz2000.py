@@ -219,6 +219,10 @@ def read_ply_xyz(path: str | os.PathLike) -> np.ndarray:
     return np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
 
 
+# The simulated camera's field of view (`simulate.camera_intrinsics`: 3:2, square pixels).
+CAMERA_FOV_DEG = (41.3, 28.2)
+
+
 def place_tripod(
     rng: np.random.Generator,
     scene: Scene,
@@ -226,22 +230,36 @@ def place_tripod(
     T_world_vehicle: np.ndarray,
     T_world_lidar: np.ndarray,
     window_ns: tuple[int, int],
-    min_visible: float = 0.75,
+    spots: int = 24,
 ) -> np.ndarray:
-    """`T_world_tls` of a levelled tripod 2.3 to 6 m to one side of the parked vehicle (beside
-    or a little behind the sensors, so neither the camera nor the Tele-15 sees it), on a free
-    spot of road or sidewalk where no car passes during the scan (`window_ns`), scanner head
-    about 1.5 m up, random heading; like a surveyor, it moves until it sees at least
-    `min_visible` of what the Tele-15 sees within 60 m."""
+    """`T_world_tls` of a levelled tripod where a surveyor would put it to match the camera's
+    view: beside the front of the parked vehicle, close to the sensors (1.8 to 3.5 m to one
+    side of the vehicle's axis, from 0.5 m behind to 2 m ahead of the Tele-15), never inside
+    the camera's field of view (legs included), with the head raised to about the camera's
+    height (1.75 to 1.95 m), on a free spot of road or sidewalk where no car passes during the
+    scan (`window_ns`), random heading. Of up to `spots` such spots it takes the one that sees
+    the most of what the camera sees within 300 m: the nearer the scanner's viewpoint to the
+    camera's, the fewer surfaces the camera sees that the scan misses (its shadows)."""
     from rig.errors import RigError
-    from rig.geometry import make_T, rotation_from_rpy
+    from rig.geometry import invert, make_T, rotation_from_rpy
 
     s = scene.street
-    targets = _lidar_view(caster, T_world_lidar)
+    targets = _camera_view(caster, T_world_lidar)
+    T_lidar_world = invert(T_world_lidar)
+    x_lidar = float((invert(T_world_vehicle) @ T_world_lidar)[0, 3])
+    # The camera sits beside the Tele-15, looking along its x axis: a tripod (legs 0.6 m
+    # out) stays outside its horizontal field of view with a margin.
+    tan_edge = np.tan(np.radians(CAMERA_FOV_DEG[0] / 2 + 4.0))
     best: tuple[float, np.ndarray] | None = None
+    tried = 0
     for _ in range(400):
         local = np.array(
-            [rng.uniform(-1.0, 2.3), rng.choice([-1.0, 1.0]) * rng.uniform(2.3, 6.0), 0.0, 1.0]
+            [
+                x_lidar + rng.uniform(-0.5, 2.0),
+                rng.choice([-1.0, 1.0]) * rng.uniform(1.8, 3.5),
+                0.0,
+                1.0,
+            ]
         )
         x, y = (T_world_vehicle @ local)[:2]
         if (
@@ -249,6 +267,9 @@ def place_tripod(
             or abs(abs(y) - s.road_half_width) < 0.3
         ):
             continue
+        in_lidar = T_lidar_world @ np.array([x, y, float(T_world_lidar[2, 3]), 1.0])
+        if in_lidar[0] > 0 and abs(in_lidar[1]) - 0.6 < in_lidar[0] * tan_edge:
+            continue  # the camera would see it
         o = scene.obstacles
         if len(o) and np.any(
             (x > o[:, 0] - 0.4) & (x < o[:, 2] + 0.4) & (y > o[:, 1] - 0.4) & (y < o[:, 3] + 0.4)
@@ -256,17 +277,17 @@ def place_tripod(
             continue
         if _run_over(scene, x, y, window_ns):
             continue
-        z = float(s.ground_z(np.array(y))) + rng.uniform(1.45, 1.6)
+        z = float(s.ground_z(np.array(y))) + rng.uniform(1.75, 1.95)
         tilt = rng.normal(0.0, np.radians(0.03), 2)
         T = make_T(rotation_from_rpy(tilt[0], tilt[1], rng.uniform(0, 2 * np.pi)), [x, y, z])
         seen = _visible_fraction(caster, np.array([x, y, z]), targets)
-        if seen >= min_visible:
-            return T
         if best is None or seen > best[0]:
             best = (seen, T)
-    # no spot is good enough: take the best one seen (the scan will miss part of the view)
+        tried += 1
+        if tried >= spots:
+            break
     if best is None or best[0] < 0.3:
-        raise RigError("found no spot for the TLS tripod that sees what the Tele-15 sees")
+        raise RigError("found no spot for the TLS tripod that sees what the camera sees")
     return best[1]
 
 
@@ -280,14 +301,16 @@ def _run_over(scene: Scene, x: float, y: float, window_ns: tuple[int, int]) -> b
     return False
 
 
-def _lidar_view(caster: Caster, T_world_lidar: np.ndarray) -> np.ndarray:
-    """Surface points (M, 3) the Tele-15 sees within 60 m, on a coarse grid of its field of view."""
-    az, el = np.meshgrid(np.radians(np.linspace(-7, 7, 15)), np.radians(np.linspace(-8, 8, 15)))
+def _camera_view(caster: Caster, T_world_lidar: np.ndarray) -> np.ndarray:
+    """Surface points (M, 3) the camera sees within 300 m, on a coarse grid of its field of
+    view (seen from the Tele-15, 10 cm from the camera and looking the same way)."""
+    half_w, half_h = (np.radians(a / 2) for a in CAMERA_FOV_DEG)
+    az, el = np.meshgrid(np.linspace(-half_w, half_w, 31), np.linspace(-half_h, half_h, 23))
     d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
     d_w = np.einsum("ij,kj->ik", d, T_world_lidar[:3, :3])
     o = np.broadcast_to(T_world_lidar[:3, 3], d_w.shape)
     hits = caster.cast(o.astype(np.float32), d_w.astype(np.float32))
-    ok = hits.t < 60.0
+    ok = hits.t < 300.0
     return o[ok] + hits.t[ok, None] * d_w[ok]
 
 

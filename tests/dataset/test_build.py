@@ -4,6 +4,7 @@ reporting, executors, and a build from a simulated capture."""
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import signal
 import subprocess
@@ -238,6 +239,21 @@ def test_simulated_capture_builds_train_and_test_samples(tiny_capture, tmp_path)
     assert score.mean_rel_error < 0.01, score
     assert score.leak_fraction < 0.03, score
     assert score.coverage > 0.3, score
+    # The steps of one sample's ground truth (what bench/bench_build.py scores) end in the very
+    # map the build stored, each step only removing depths.
+    from dataset.build import ground_truth_stages, plan_capture
+
+    cfg = _cfg(kitti=KittiConfig(), undistort=False)
+    task = next(t for t in plan_capture(tiny_capture, cfg, calib).tasks() if t.station)
+    stages = ground_truth_stages(task, cfg)
+    record = next(r for r in reader.records if r.id == task.sample_id)
+    np.testing.assert_array_equal(stages["motion"], store.read_depth(ds / record.gt))
+    np.testing.assert_array_equal(stages["partial"], store.read_depth(ds / record.partial_depth))
+    steps = [stages[k] for k in ("rendered", "seen_through", "dynamic", "motion")]
+    for before, after in itertools.pairwise(steps):
+        assert np.all((after == before) | (after == 0))
+    assert record.quality["tls_point_times"] is True  # LAS gps_time read: the point times
+    assert record.quality["gt_moved_pixels"] >= 0
 
 
 @pytest.mark.slow
@@ -256,3 +272,42 @@ def test_stations_without_an_accepted_calibration_give_no_test_samples(tiny_capt
     assert any(f"{first} rejected by calibration (fitness 0.2)" in n for n in plan.notes)
     tests = [i for i in plan.ids if "ScanPos" in i]
     assert tests and all(second in i for i in tests)
+
+
+# --- scan point times ----------------------------------------------------------------------------
+
+
+def test_las_gps_time_converts_to_unix_ns_across_leap_seconds():
+    from dataset.build import adjusted_gps_to_unix_ns
+
+    # GPS seconds = Unix seconds - 315964800 + (GPS - UTC); LAS adjusted = GPS seconds - 1e9.
+    unix = np.array([1_483_228_799, 1_483_228_800, 1_721_135_363, 1_300_000_000])
+    leap = np.array([17, 18, 18, 15])
+    adjusted = (unix - 315_964_800 + leap).astype(np.float64) - 1e9 + 0.25
+    np.testing.assert_array_equal(
+        adjusted_gps_to_unix_ns(adjusted), unix * 1_000_000_000 + 250_000_000
+    )
+
+
+def test_scan_times_of_a_las_file_are_read_back_on_the_unix_clock(tmp_path):
+    import datetime as dt
+
+    from dataset.build import _scan_times
+    from rig.sim.vz2000 import TlsScan, unix_ns_to_adjusted_gps, write_las, write_ply
+
+    rng = np.random.default_rng(0)
+    t_ns = np.sort(rng.integers(1_721_135_363_000_000_000, 1_721_135_366_000_000_000, 500))
+    t_ns -= t_ns % 1000  # the simulator writes microseconds
+    scan = TlsScan(
+        rng.uniform(-50, 50, (500, 3)),
+        np.zeros(500, np.float32),
+        np.zeros(500, np.float32),
+        unix_ns_to_adjusted_gps(t_ns),
+    )
+    write_las(tmp_path / "s.las", scan, dt.date(2024, 7, 16))
+    write_ply(tmp_path / "s.ply", scan)
+    got = _scan_times(str(tmp_path / "s.las"), 500)
+    # float64 GPS seconds of 2024 hold microseconds to within a few hundred nanoseconds
+    assert got is not None and np.max(np.abs(got - t_ns)) < 1000
+    assert _scan_times(str(tmp_path / "s.las"), 499) is None  # not the points read
+    assert _scan_times(str(tmp_path / "s.ply"), 500) is None  # no standard time column

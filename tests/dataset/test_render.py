@@ -116,7 +116,16 @@ def brute_force_zbuffer(intr: Intrinsics, pts: np.ndarray, z_min, z_max) -> np.n
     return depth
 
 
-@pytest.mark.parametrize("dist", [(), DIST])
+@pytest.mark.parametrize(
+    "dist",
+    [
+        (),
+        DIST,
+        (-0.1, 0.03, 0.0, 0.0, 0.0),  # zero terms are left out of the evaluation
+        (-0.1, 0.0, 0.0, 0.002, 0.0),
+        (0.05, -0.02, 0.001, 0.0, 0.01, 0.02, 0.0, 0.003),  # rational model
+    ],
+)
 def test_zbuffer_matches_brute_force_exactly(dist):
     intr = Intrinsics.from_fov(40, 30, 50.0, 40.0, dist)
     rng = np.random.default_rng(1)
@@ -314,6 +323,66 @@ def test_dynamic_mask_finds_objects_present_in_one_source_only():
     assert not dynamic_mask(live, np.zeros_like(gt)).any()
     with pytest.raises(RenderError, match="one size"):
         dynamic_mask(live, gt[:10])
+
+
+def _station_frames(k: int, car_cols, rng) -> np.ndarray:
+    """k frames (k, 40, 60, 3) uint8 of a still camera: a textured street with a bright car
+    (rows 20-27, 8 columns wide) at column car_cols[i] in frame i (None: absent), each frame
+    with its own exposure gain and sensor noise."""
+    base = np.clip(60 + 40 * np.sin(np.arange(60) / 3.0)[None, :] + np.arange(40)[:, None], 0, 255)
+    frames = []
+    for c in car_cols[:k]:
+        img = np.repeat(base[..., None], 3, axis=2).astype(np.float64)
+        if c is not None:
+            img[20:28, c : c + 8] = (230.0, 40.0, 40.0)
+        img = img * (1 + rng.uniform(-0.02, 0.02)) + rng.normal(0, 1.5, img.shape)
+        frames.append(np.clip(np.round(img), 0, 255).astype(np.uint8))
+    return np.stack(frames)
+
+
+def test_motion_masks_find_what_moves_in_each_frame_only():
+    from dataset.render import motion_masks
+
+    rng = np.random.default_rng(3)
+    cols = [None, None, 5, 15, 25, None, None]
+    moved = motion_masks(_station_frames(7, cols, rng))
+    assert moved.shape == (7, 40, 60)
+    for k, c in enumerate(cols):
+        if c is None:
+            assert not moved[k].any(), k  # gain jitter and noise are not motion
+        else:
+            assert moved[k, 21:27, c + 1 : c + 7].all()  # the car, inside its blur margin
+            outside = np.ones((40, 60), bool)
+            outside[18:30, max(c - 2, 0) : c + 10] = False
+            assert not moved[k][outside].any()
+    # Too few frames for a median: nothing can be told.
+    assert not motion_masks(_station_frames(2, [None, 5], rng)).any()
+    with pytest.raises(RenderError, match="expected frames"):
+        motion_masks(np.zeros((5, 4)))
+
+
+def test_scanned_movers_flags_points_taken_while_their_pixel_saw_motion():
+    from dataset.render import scanned_movers
+
+    k, h, w = 5, 4, 6
+    times = np.array([100, 200, 300, 400, 500])
+    moved = np.zeros((k, h, w), bool)
+    moved[2, 1, 1] = True  # something passes pixel (1, 1) in the frame at t = 300
+    moved[4, 3, 5] = True  # and pixel (3, 5) in the last frame
+    pixel = np.array([1 * w + 1, 1 * w + 1, 1 * w + 1, 3 * w + 5, 3 * w + 5, 0])
+    t_pts = np.array([250, 350, 160, 480, 5000, 2000])
+    got = scanned_movers(pixel, t_pts, times, moved)
+    want = np.zeros((h, w), bool)
+    # 250 and 350 lie next to the frame at 300; 160 does not (frames at 100 and 200).
+    want[1, 1] = True
+    # 5000 and 2000 lie outside the frames (more than one interval away): any motion at
+    # their pixel counts; (3, 5) moved, (0, 0) never did.
+    want[3, 5] = True
+    np.testing.assert_array_equal(got, want)
+    only_160 = scanned_movers(pixel[2:3], t_pts[2:3], times, moved)
+    assert not only_160.any()
+    with pytest.raises(RenderError, match="increasing frame times"):
+        scanned_movers(pixel, t_pts, times[::-1], moved)
 
 
 # --- the score ---------------------------------------------------------------------------------

@@ -102,7 +102,7 @@ def test_truth_matches_rig_yaml(sim_capture, sim_truth):
             f.station == st.name for f in sim_truth.frames if f.stem in t.frames
         )
         # T_lidar_tls is a few metres: the tripod stands beside the vehicle
-        assert 2.0 < np.linalg.norm(T_true[:2, 3]) < 7.0
+        assert 1.5 < np.linalg.norm(T_true[:2, 3]) < 4.5
     T_rig = cap.T_cam_lidar
     T_true = np.array(sim_truth.T_cam_lidar)
     assert 0 < rotation_angle_deg(T_rig, T_true) < 0.5 and translation_error_m(T_rig, T_true) < 0.02

@@ -98,3 +98,38 @@ def test_ply_roundtrip_with_trimesh(tmp_path):
     assert np.array_equal(read_ply_xyz(tmp_path / "s.ply"), s.xyz)
     cloud = trimesh.load(tmp_path / "s.ply")
     assert np.allclose(np.asarray(cloud.vertices), s.xyz)
+
+
+def test_tripod_stands_beside_the_sensors_out_of_the_cameras_view_and_sees_most_of_it():
+    from rig.geometry import invert
+    from rig.sim import PRESETS
+    from rig.sim.simulate import HFOV_DEG, build_world
+    from rig.sim.vz2000 import _camera_view, _visible_fraction, place_tripod
+
+    w = build_world(PRESETS["tiny"], 0)
+    stop = w.traj.stops[0]
+    mid = (stop.start_ns + stop.end_ns) // 2
+    T_wv = w.traj.T_world_vehicle(mid)
+    T_wl = T_wv @ w.T_vehicle_lidar
+    window = (stop.start_ns, stop.end_ns)
+    targets = _camera_view(w.caster, T_wl)
+    assert len(targets) > 300  # the camera's view, sampled
+
+    def placed(spots: int):
+        T = place_tripod(np.random.default_rng(4), w.scene, w.caster, T_wv, T_wl, window, spots)
+        return T, _visible_fraction(w.caster, T[:3, 3], targets)
+
+    T, seen = placed(24)
+    in_vehicle = (invert(T_wv) @ T)[:3, 3]
+    x_lidar = w.T_vehicle_lidar[0, 3]
+    assert x_lidar - 0.5 <= in_vehicle[0] <= x_lidar + 2.0
+    assert 1.8 <= abs(in_vehicle[1]) <= 3.5
+    ground = float(w.scene.street.ground_z(np.array(T[1, 3])))
+    assert 1.75 <= T[2, 3] - ground <= 1.95  # head raised to about the camera's height
+    assert np.degrees(np.arccos(T[2, 2])) < 0.3  # levelled
+    # Outside the camera's horizontal field of view, legs (0.6 m) included.
+    x_cam, _, z_cam = (invert(T_wv @ w.T_vehicle_cam) @ T)[:3, 3]
+    assert z_cam <= 0 or np.degrees(np.arctan2(abs(x_cam) - 0.6, z_cam)) > HFOV_DEG / 2
+    # The best of the spots tried: no worse than the first one, and most of the view.
+    _, first = placed(1)
+    assert seen >= first and seen > 0.85
