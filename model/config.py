@@ -79,6 +79,17 @@ class LossConfig(_Strict):
     # which is most of the image, and the teacher never learns their depth; Monodepth2 starts
     # from pretrained encoders and needs no warm-up. Not stated in either paper.
     automask_after: int = Field(0, ge=0)
+    # Teacher input augmentation (not in the paper): each training image's partial-depth input
+    # keeps only a random box of (lo, hi) of its extent's height and width, while L_part still
+    # scores every measured pixel, so the teacher is supervised where it has no input, the
+    # extension it is used for. Read literally, the paper only ever scores the teacher where its
+    # input is, which a network meets by copying the input. None: off.
+    part_input_keep: tuple[float, float] | None = None
+    # The same crop for the generator phase (not in the paper): the propagation starts from the
+    # cropped partial depth (and mixes in the teacher's depth for that input), while the pseudo
+    # depth and its scale s come from the teacher given the whole partial depth, so the
+    # generator learns to extend towards what a better-informed teacher predicts. None: off.
+    gen_part_input_keep: tuple[float, float] | None = None
     w_pe: float = 1.0  # teacher: photometric
     w_part: float = 1.0  # teacher: partial depth (not stated)
     w_smooth: float = 1e-3  # teacher: edge-aware smoothness, divided by 2^s (Monodepth2)
@@ -124,6 +135,15 @@ class EvalConfig(_Strict):
     device: Literal["auto", "cpu", "cuda"] = "auto"
 
 
+# The output range of every preset: the Tele-15's returns in the simulated streets reach 500 m and
+# the VZ-2000 ground truth 1 km (towers at the street's end), so a 100-250 m sigmoid range cannot
+# even reproduce the network's own input, and every far pixel is clamped (on the benchmark's
+# held-out streets 3-5 % of the pixels outside the input lie beyond 250 m, and they dominate
+# RMSE). 1 m is below the Tele-15's 3 m minimum range and the nearest ground truth (~7 m);
+# raising min_depth from Monodepth2's 0.1 m keeps the far end of the sigmoid usable (the
+# disparity range shrinks tenfold). Not stated in the paper.
+_RANGE = {"min_depth": 1.0, "max_depth": 1000.0}
+
 PRESETS: dict[str, dict[str, Any]] = {
     # Seconds-to-minutes smoke run (the README demo and the tests).
     "tiny": {
@@ -134,14 +154,23 @@ PRESETS: dict[str, dict[str, Any]] = {
             "stem_channels": 8,
             "decoder_channels": (8, 8, 16, 16, 32),
             "pose_width": 16,
-            "max_depth": 120.0,
+            **_RANGE,
             "dropout": 0.2,
         },
         "data": {"height": 64, "width": 96, "batch_size": 4},
-        "loss": {"automask_after": 150},
+        # The teacher input crop (LossConfig.part_input_keep): on the simulated benchmark's
+        # held-out streets (tiny preset, 150 + 60 steps) it cut the RMSE outside the input by
+        # 17 % (67.8 -> 56.5 m for the teacher with P scaling) and raised delta1 outside from
+        # 0.25 to 0.33 for STN+PPG+PDC. Off in "paper" (not in the paper).
+        "loss": {"automask_after": 150, "part_input_keep": (0.4, 1.0)},
         "optim": {"lr": 5e-4, "disc_lr": 2e-4, "teacher_steps": 150, "generator_steps": 60},
     },
-    # A run that fits a 2-core CPU in under an hour.
+    # A run that fits a 2-core CPU in under an hour. A generator step costs ~3 teacher steps
+    # (five stage crops, two discriminator passes): bench/bench_model.py, one thread, load ~2:
+    # 0.94 s and 2.8 s a step, 37.5 min for 1200 + 400 steps without data loading; the
+    # simulated benchmark's half-length run (600 + 150 steps, data loading included) took 21.1
+    # min of CPU, which extrapolates to ~48 min for these steps. 1500 + 500 steps (the first
+    # setting) extrapolated to 71 min.
     "cpu": {
         "checkpoint_every": 200,
         "model": {
@@ -149,11 +178,11 @@ PRESETS: dict[str, dict[str, Any]] = {
             "stem_channels": 8,
             "decoder_channels": (8, 16, 32, 64, 128),
             "pose_width": 16,
-            "max_depth": 250.0,
+            **_RANGE,
         },
         "data": {"height": 96, "width": 160, "batch_size": 6},
-        "loss": {"automask_after": 1000},
-        "optim": {"lr": 3e-4, "disc_lr": 1e-4, "teacher_steps": 1500, "generator_steps": 500},
+        "loss": {"automask_after": 800, "part_input_keep": (0.4, 1.0)},  # see "tiny"
+        "optim": {"lr": 3e-4, "disc_lr": 1e-4, "teacher_steps": 1200, "generator_steps": 400},
     },
     # The paper's setting for a GPU.
     "paper": {
@@ -164,8 +193,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "pose_layers": 18,
             "pose_width": 64,
             # LEAD's LiDAR "effective range is from 3 meters to 200 meters" (§4.1) and its test
-            # set scores > 80 m, so the output range exceeds Monodepth2's 100 m.
-            "max_depth": 250.0,
+            # set scores > 80 m, so the output range exceeds Monodepth2's 100 m (see _RANGE).
+            **_RANGE,
         },
         "data": {"height": 192, "width": 640, "batch_size": 12, "num_workers": 4},
         "loss": {"automask_after": 5_000},

@@ -28,6 +28,8 @@ class SampleRecord(Protocol):
     id: str
     split: str
     resampling: str | None  # KITTI resampling mode (center | sparse | random | bottom) or None
+    prev_image: str | None  # the t-1 / t+1 frames' paths, None where the drive has none
+    next_image: str | None
 
 
 class FrameSample(Protocol):
@@ -262,6 +264,33 @@ def make_loader(
         # or a resumed run's dropout and augmentation draws would shift by one.
         generator=torch.Generator().manual_seed(0),
     )
+
+
+class SubsetSource:
+    """The samples `index` of `source`, in that order, with the source's sample API (and its
+    `records`, when it has them)."""
+
+    def __init__(self, source: SampleSource, index: list[int]) -> None:
+        self.source, self.index = source, list(index)
+        records = getattr(source, "records", None)
+        self.records = None if records is None else [records[i] for i in self.index]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def sample(self, i: int) -> FrameSample:
+        return self.source.sample(self.index[i])
+
+
+def with_neighbours(source: SampleSource) -> SampleSource:
+    """The samples of `source` whose records name both a t-1 and a t+1 frame (the first and last
+    frame of a drive have only one neighbour; the builder still makes them train samples). A
+    source without `records` is returned as it is: its samples are checked as they are read."""
+    records = getattr(source, "records", None)
+    if records is None:
+        return source
+    keep = [i for i, r in enumerate(records) if r.prev_image and r.next_image]
+    return source if len(keep) == len(records) else SubsetSource(source, keep)
 
 
 def open_split(ds, split: str) -> SampleSource:

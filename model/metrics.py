@@ -9,8 +9,11 @@ Protocol (reference notes Part B §1.5, Monodepth2 `evaluate_depth.py`; LEAD pap
 - predictions are clamped to [min_depth, max_depth] after scaling (Monodepth2 clamps to 80 m);
 - range bins on the ground-truth depth: "<80m", ">80m" (LEAD Tab. 2), "all";
 - two regions, stated in every table: "all" (every valid GT pixel) and "outside" (only pixels
-  where the partial-depth input has no measurement, the depth-uncropping protocol of
-  prdepth's `masks = cropped_depth == 0`);
+  outside the partial-depth input's footprint, `input_footprint`: the convex hull of its
+  measured pixels). prdepth's depth-uncropping protocol scores `cropped_depth == 0`, which for
+  its dense crops is exactly "outside the crop"; a MEMS scan is sparse inside its field of
+  view, and scoring its gaps (a few pixels from a measurement, easy interpolation) as
+  "outside" would mix interpolation into the extension figure;
 - scale correction (LEAD Tab. 1 "SC"): "none"; "M" the per-image ratio median(GT)/median(pred)
   over the valid GT; "F" one fixed factor, the mean of the per-image M factors over the test
   set; "P" median(partial)/median(pred) over the measured partial-depth pixels.
@@ -23,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 
+import cv2
 import numpy as np
 
 from model.errors import ModelError
@@ -118,12 +122,27 @@ def fixed_scale(m_factors: Iterable[float]) -> float:
     return float(vals.mean())
 
 
+def input_footprint(partial: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the region the partial depth covers, the convex hull of its measured pixels
+    (pixel centres, boundary included) together with the measured pixels themselves. All False
+    when nothing is measured."""
+    on = partial > 0
+    if not on.any():
+        return on
+    ys, xs = np.nonzero(on)
+    hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32))
+    out = np.zeros(on.shape, np.uint8)
+    cv2.fillConvexPoly(out, hull, 1)
+    return out.astype(bool) | on
+
+
 def region_masks(
     gt: np.ndarray, partial: np.ndarray, min_depth: float = 1e-3
 ) -> dict[str, np.ndarray]:
-    """{"all": valid GT, "outside": valid GT where the partial depth has no measurement}."""
+    """{"all": valid GT, "outside": valid GT outside the partial depth's footprint
+    (`input_footprint`)}."""
     valid = valid_gt(gt, min_depth)
-    return {"all": valid, "outside": valid & ~(partial > 0)}
+    return {"all": valid, "outside": valid & ~input_footprint(partial)}
 
 
 def score_image(

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from model.config import TrainConfig
-from model.data import FrameDataset, SampleSource, StepBatches, make_loader
+from model.data import FrameDataset, SampleSource, StepBatches, make_loader, with_neighbours
 from model.errors import ModelError
 from model.geometry import warp
 from model.losses import (
@@ -50,6 +50,7 @@ from model.ppg import (
     median_ratio_mix,
     offsets,
     pad_into,
+    partial_bbox,
     relative_boxes,
     stage_boxes,
     teacher_scale,
@@ -149,10 +150,30 @@ def _floats(terms: dict) -> dict[str, float]:
     }
 
 
+def crop_partial_input(partial: torch.Tensor, keep: tuple[float, float]) -> torch.Tensor:
+    """partial: (B, 1, H, W) metres, 0 = none -> the same with only a random box of each image's
+    measured extent kept: height and width fractions drawn from U[keep] (independently), the box
+    placed uniformly inside the extent (`LossConfig.part_input_keep`). Uses torch's global RNG."""
+    b, _, height, width = partial.shape
+    box = partial_bbox(partial > 0)
+    f = torch.empty(b, 2).uniform_(*keep)
+    h = (box[:, 2] * f[:, 0]).round().long().clamp_min(1)
+    w = (box[:, 3] * f[:, 1]).round().long().clamp_min(1)
+    y0 = box[:, 0] + ((box[:, 2] - h + 1) * torch.rand(b)).long().clamp_max(box[:, 2] - h)
+    x0 = box[:, 1] + ((box[:, 3] - w + 1) * torch.rand(b)).long().clamp_max(box[:, 3] - w)
+    ys, xs = torch.arange(height), torch.arange(width)
+    rows = (ys[None] >= y0[:, None]) & (ys[None] < (y0 + h)[:, None])
+    cols = (xs[None] >= x0[:, None]) & (xs[None] < (x0 + w)[:, None])
+    mask = (rows[:, :, None] & cols[:, None, :])[:, None].to(partial.device)
+    return partial * mask.to(partial.dtype)
+
+
 def teacher_losses(
     models: LeadModels, batch, cfg: TrainConfig, automask: bool | None = None
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Paper Eq. L_t = w_pe L_pe + w_p L_part + w_s L_smooth, over the output scales.
+    With `loss.part_input_keep` the teacher's input is a random crop of the partial depth
+    (`crop_partial_input`) while L_part scores all of it.
 
     automask: auto-masking on or off (None: the config's `automask`; `_step` turns it off before
     `automask_after`). Every scale's depth is upsampled to the input size before warping
@@ -163,7 +184,10 @@ def teacher_losses(
     automask = lc.automask if automask is None else automask
     frames, aug = batch.frames, batch.frames_aug
     target = frames[:, 1]
-    depths = models.teacher(aug[:, 1], batch.partial)
+    inp = batch.partial
+    if lc.part_input_keep is not None:
+        inp = crop_partial_input(batch.partial, lc.part_input_keep)
+    depths = models.teacher(aug[:, 1], inp)
     poses = relative_poses(models.pose, aug[:, 0], aug[:, 1], aug[:, 2])
     T = pose_matrices(poses)
     size = tuple(target.shape[-2:])
@@ -200,7 +224,10 @@ def generator_losses(
     stage which aligns with RGB images of the previous stage is regarded as the false samples"),
     restricted to where the previous depth is defined, so stage 1's fake has the same support as
     its real sample, the (possibly sparse) partial depth. The previous stage's depth is detached:
-    each stage learns from its input, as at test time.
+    each stage learns from its input, as at test time. With `loss.gen_part_input_keep` the
+    propagation starts from a random crop of the partial depth (`crop_partial_input`) and mixes
+    in the teacher's depth for that crop, while L_pseudo's target and s stay those of the whole
+    partial depth.
     Returns (loss, logs, pairs): pairs holds, per stage, (RGB, real depth, fake depth detached)
     for the discriminator update.
     """
@@ -213,14 +240,18 @@ def generator_losses(
         s = teacher_scale(teacher_depth, partial)
         pseudo = s.view(-1, 1, 1, 1) * teacher_depth
         T = pose_matrices(relative_poses(models.pose, aug[:, 0], aug[:, 1], aug[:, 2]), s)
-    boxes = stage_boxes(partial > 0, mc.n_stages)
-    prev = crop(partial, boxes[0])
+        partial_in, teacher_in = partial, teacher_depth
+        if lc.gen_part_input_keep is not None:
+            partial_in = crop_partial_input(partial, lc.gen_part_input_keep)
+            teacher_in = models.teacher(rgb_aug, partial_in)[0].float()
+    boxes = stage_boxes(partial_in > 0, mc.n_stages)
+    prev = crop(partial_in, boxes[0])
     peg_sum = pse_sum = adv_sum = 0.0
     pairs = []
     for i in range(1, mc.n_stages + 1):
         b = boxes[i]
         prev_pad = pad_into(prev, boxes[i - 1], b)
-        _, mixed = median_ratio_mix(prev_pad, crop(teacher_depth, b), mc.mix_support)
+        _, mixed = median_ratio_mix(prev_pad, crop(teacher_in, b), mc.mix_support)
         d_i = models.generator(crop(rgb_aug, b), mixed)[0]
         off = offsets(b, device=rgb.device)
         with torch.autocast(d_i.device.type, enabled=False):
@@ -431,6 +462,8 @@ def train(
         _write_text_atomic(
             out_dir / "config.json", json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n"
         )
+    # Self-supervision needs t-1 and t+1: a drive's first and last frames are left out.
+    source = with_neighbours(source)
     dataset = FrameDataset(source, cfg.data.height, cfg.data.width, cfg.data.augment)
     end = total if stop_after is None else min(total, stop_after)
     batches = StepBatches(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -14,6 +16,7 @@ from model.data import (
     make_loader,
     resize_sparse_depth,
     scale_K,
+    with_neighbours,
 )
 from model.errors import ModelError
 from tests.model.synthetic import SynthRecord, SynthSample, SynthSource
@@ -89,6 +92,28 @@ def test_training_needs_neighbours():
         FrameDataset(One(), 64, 96, augment=False, need_neighbours=False)[(0, 0)]["frames"].shape[0]
         == 3
     )
+
+
+def test_training_set_leaves_out_frames_without_both_neighbours():
+    src = SynthSource([0], frames=3)
+
+    class Records:
+        records = (
+            SimpleNamespace(prev_image=None, next_image="b.png"),  # a drive's first frame
+            SimpleNamespace(prev_image="a.png", next_image="c.png"),
+            SimpleNamespace(prev_image="b.png", next_image=None),  # its last frame
+        )
+
+        def __len__(self):
+            return 3
+
+        def sample(self, i):
+            return src.sample(i)
+
+    kept = with_neighbours(Records())
+    assert len(kept) == 1 and kept.sample(0) is src.sample(1)
+    assert kept.records[0].prev_image == "a.png"
+    assert with_neighbours(src) is src  # no records: checked as samples are read
 
 
 def test_loader_yields_batches():

@@ -13,6 +13,7 @@ from model.metrics import (
     ause,
     depth_errors,
     fixed_scale,
+    input_footprint,
     region_masks,
     scale_factor,
     score_image,
@@ -54,12 +55,24 @@ def test_scale_modes():
     assert scale_factor("P", pred, gt, np.zeros_like(partial)) == 1.0  # nothing to scale from
 
 
+def test_outside_region_excludes_the_gaps_inside_a_sparse_scan():
+    gt = np.full((7, 9), 20.0)
+    partial = np.zeros((7, 9))
+    partial[1, 2] = partial[1, 5] = partial[4, 2] = partial[4, 5] = 10.0  # a sparse 4x4 "scan"
+    inside = np.zeros((7, 9), bool)
+    inside[1:5, 2:6] = True  # its footprint, gaps included
+    assert (input_footprint(partial) == inside).all()
+    assert (region_masks(gt, partial)["outside"] == ~inside).all()
+    assert not input_footprint(np.zeros((3, 3))).any()
+    assert region_masks(gt, np.zeros((7, 9)))["outside"].all()
+
+
 def test_regions_and_range_bins():
     gt = np.array([[10.0, 50.0, 100.0, 200.0, 0.0, np.nan]])
-    partial = np.array([[10.0, 0.0, 0.0, 200.0, 0.0, 0.0]])
+    partial = np.array([[0.0, 0.0, 0.0, 200.0, 0.0, 0.0]])
     masks = region_masks(gt, partial)
     assert masks["all"].tolist() == [[True, True, True, True, False, False]]
-    assert masks["outside"].tolist() == [[False, True, True, False, False, False]]
+    assert masks["outside"].tolist() == [[True, True, True, False, False, False]]
     pred = gt.copy()
     pred[0, 1] = 100.0  # the one wrong pixel: 50 m predicted as 100 m
     pred = np.nan_to_num(pred)
@@ -67,9 +80,9 @@ def test_regions_and_range_bins():
     assert s["all"]["<80m"]["abs_rel"] == pytest.approx(0.5)  # pixels 10 m and 50 m
     assert s["all"][">80m"]["abs_rel"] == 0.0  # 100 m, 200 m
     assert s["all"]["all"]["abs_rel"] == pytest.approx(0.25)
-    assert s["outside"]["<80m"]["abs_rel"] == pytest.approx(1.0)  # only the 50 m pixel
+    assert s["outside"]["<80m"]["abs_rel"] == pytest.approx(0.5)  # the 10 m and 50 m pixels
     assert s["outside"][">80m"]["rmse"] == 0.0  # only the 100 m pixel
-    assert s["outside"]["all"]["a1"] == pytest.approx(0.5)
+    assert s["outside"]["all"]["a1"] == pytest.approx(2 / 3)
 
 
 def test_aggregate_averages_per_image_not_per_pixel():

@@ -17,6 +17,7 @@ from model.data import FrameDataset, StepBatches, make_loader
 from model.errors import ModelError
 from model.train import (
     LeadModels,
+    crop_partial_input,
     discriminator_losses,
     generator_losses,
     latest_checkpoint,
@@ -55,6 +56,24 @@ def test_teacher_loss_falls_when_overfitting_one_batch():
     assert _falls(losses), losses
 
 
+def test_crop_partial_input_keeps_one_box_inside_the_measured_extent():
+    partial = torch.zeros(3, 1, 12, 14)
+    partial[:, :, 2:10, 3:11] = 7.0  # an 8 x 8 extent
+    partial[2] = 0.0  # an image without measurements stays empty
+    torch.manual_seed(1)
+    out = crop_partial_input(partial, (0.5, 1.0))
+    for k in range(2):
+        on = torch.nonzero(out[k, 0])
+        (y0, x0), (y1, x1) = on.min(0).values.tolist(), on.max(0).values.tolist()
+        assert y0 >= 2 and x0 >= 3 and y1 <= 9 and x1 <= 10  # inside the extent
+        assert 4 <= y1 - y0 + 1 <= 8 and 4 <= x1 - x0 + 1 <= 8  # half to all of each side
+        assert len(on) == (y1 - y0 + 1) * (x1 - x0 + 1)  # one solid box
+        assert (out[k][out[k] > 0] == 7.0).all()  # values kept, none invented
+    assert not out[2].any()
+    full = crop_partial_input(partial, (1.0, 1.0))
+    assert torch.equal(full, partial)
+
+
 def test_generator_loss_falls_when_overfitting_one_batch():
     torch.manual_seed(0)
     torch.set_flush_denormal(True)
@@ -77,6 +96,25 @@ def test_generator_loss_falls_when_overfitting_one_batch():
         d_opt.step()
         losses.append(logs["photo"] + logs["pseudo"])
     assert _falls(losses), losses
+
+
+def test_generator_input_crop_changes_the_propagation_not_the_pseudo_target():
+    torch.manual_seed(0)
+    plain_cfg = micro_config(model={"dropout": 0.0})
+    crop_cfg = micro_config(model={"dropout": 0.0}, loss={"gen_part_input_keep": (0.3, 0.3)})
+    same_cfg = micro_config(model={"dropout": 0.0}, loss={"gen_part_input_keep": (1.0, 1.0)})
+    models, batch = LeadModels(plain_cfg), _batch(plain_cfg)
+    models.eval()
+    with torch.no_grad():
+        _, plain, pairs = generator_losses(models, batch, plain_cfg)
+        _, same, _ = generator_losses(models, batch, same_cfg)  # the whole input kept
+        _, cropped, crop_pairs = generator_losses(models, batch, crop_cfg)
+    for k in ("photo", "pseudo", "scale"):  # "adv": the discriminator's random augmentation
+        assert same[k] == pytest.approx(plain[k], rel=1e-4), k
+    assert cropped["scale"] == pytest.approx(plain["scale"])  # s from the whole partial depth
+    # Stage 1's real sample is the partial depth in box 0, now the cropped input's smaller box.
+    assert crop_pairs[0][1].shape[-1] < pairs[0][1].shape[-1]
+    assert cropped["pseudo"] != pytest.approx(plain["pseudo"])
 
 
 def test_train_writes_checkpoints_that_load_with_weights_only(tmp_path):
@@ -188,7 +226,9 @@ def test_automask_only_lowers_the_photometric_term():
     cfg = micro_config()
     models, batch = LeadModels(cfg), _batch(cfg)
     with torch.no_grad():
+        torch.manual_seed(1)  # the same random input crop (loss.part_input_keep) in both calls
         _, masked = teacher_losses(models, batch, cfg, automask=True)
+        torch.manual_seed(1)
         _, plain = teacher_losses(models, batch, cfg, automask=False)
     assert masked["photo"] <= plain["photo"] + 1e-4
     assert masked["partial"] == pytest.approx(plain["partial"])

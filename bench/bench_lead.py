@@ -1,0 +1,286 @@
+"""The end-to-end simulated benchmark of issue #6: simulate streets, calibrate, build one dataset,
+train a preset, evaluate, and judge the issue's criteria.
+
+    .venv/bin/python bench/bench_lead.py --preset cpu [--caps /tmp/h6/caps] [--work /tmp/h6]
+        [--train-seeds 2,3,4,5,6,8] [--test-seeds 11,12,13] [--threads 1] [--set optim.lr=3e-4]
+
+1. Every seed's capture is simulated once (`lead-simulate --preset demo --seed S`) and cached
+   under --caps; the held-out (test) seeds are calibrated (`lead-calibrate`: their TLS stations
+   give the ground truth). Train seeds are calibrated only with --calibrate-train: the build
+   keeps station frames out of training whether or not a station is calibrated, so their
+   calibration would only add test samples of the training streets, which are not scored here.
+2. One dataset (`lead-build-dataset` over all captures, cached and resumed under --work). The
+   build puts every drive frame into "train" and every station frame into "test", whatever the
+   capture; the benchmark then takes the train split of the train seeds only and the test split
+   of the held-out seeds only (by each record's source capture), so no frame of a test street is
+   trained on (the held-out streets' drive frames are built but unused).
+3. Training with `model.train.train` (resumed when the run folder holds checkpoints), timed
+   (wall and this process's CPU time).
+4. `model.evaluate.evaluate` on the held-out test frames: the tables (region outside the
+   partial-depth input and all valid ground truth, range bin "all"), then PASS/FAIL of the
+   issue's criteria outside the input: the full model beats IP-Basic and MonoDepth2-P on RMSE
+   and delta < 1.25, its RMSE is >= 10 % below MonoDepth2-P's, and the ablation order
+   STN < STN+PPG < STN+PPG+PDC holds (RMSE falls and delta < 1.25 rises row by row).
+The peer figure is MonoDepth2-P (the teacher with P scaling) from the same run, as a ratio.
+Exit status 0 when every criterion passes, 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+BIN = ROOT / ".venv" / "bin"
+ROWS = ("STN", "STN+PPG", "STN+PPG+PDC", "IP-Basic", "MonoDepth2-P")
+SHOWN = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+HEAD = ("AbsRel", "SqRel", "RMSE", "RMSElog", "d<1.25", "d<1.25^2", "d<1.25^3")
+FULL, TEACHER_P, IPB = "STN+PPG+PDC", "MonoDepth2-P", "IP-Basic"
+
+
+def _seeds(text: str) -> list[int]:
+    return [int(s) for s in text.split(",") if s.strip()]
+
+
+def _sh(cmd: list[str], log: Path) -> None:
+    """Run a project command, its output into `log`; a failure stops the benchmark."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("w") as f:
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+    if rc not in (0,):
+        tail = log.read_text()[-2000:]
+        raise SystemExit(f"bench_lead: {' '.join(cmd)} exited {rc}; log {log}:\n{tail}")
+
+
+def prepare_captures(caps: Path, seeds: list[int], calibrate: set[int], work: Path) -> list[Path]:
+    out = []
+    for s in seeds:
+        cap = caps / f"s{s}"
+        if not (cap / "rig.yaml").exists():
+            print(f"  simulate seed {s} -> {cap}", flush=True)
+            _sh(
+                [str(BIN / "lead-simulate"), str(cap), "--preset", "demo", "--seed", str(s),
+                 "--formats", "pcap", "--force"],
+                work / "logs" / f"simulate_s{s}.log",
+            )  # fmt: skip
+        if s in calibrate and not (cap / "calibration.yaml").exists():
+            print(f"  calibrate seed {s}", flush=True)
+            log = work / "logs" / f"calibrate_s{s}.log"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            with log.open("w") as f:
+                rc = subprocess.run(
+                    [str(BIN / "lead-calibrate"), str(cap), "--json"],
+                    stdout=f, stderr=subprocess.STDOUT,
+                ).returncode  # fmt: skip
+            if rc == 2 or not (cap / "calibration.yaml").exists():  # 1 = a station rejected
+                raise SystemExit(f"bench_lead: calibration of {cap} failed; see {log}")
+        out.append(cap)
+    return out
+
+
+def subset(reader, keep):
+    """The records of a `DatasetReader` that `keep` accepts, with the reader's sample API."""
+    from model.data import SubsetSource
+
+    return SubsetSource(reader, [i for i, r in enumerate(reader.records) if keep(r)])
+
+
+def _parse_set(items: list[str]) -> dict:
+    """["optim.lr=3e-4", ...] -> nested overrides (values parsed as JSON, else kept as text)."""
+    out: dict = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        try:
+            val = json.loads(value)
+        except json.JSONDecodeError:
+            val = value
+        node = out
+        *parents, last = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[last] = tuple(val) if isinstance(val, list) else val
+    return out
+
+
+def print_table(table: dict, region: str, title: str) -> None:
+    print(f"\n{title} (range bin: all; metrics averaged per image)")
+    print(f"  {'method':<14} {'SC':<4} {'imgs':>4} " + " ".join(f"{h:>8}" for h in HEAD))
+    sc = {"IP-Basic": "none"}
+    for name in ROWS:
+        v = table[name][region]["all"]
+        cells = " ".join(f"{v[k]:8.3f}" for k in SHOWN)
+        print(f"  {name:<14} {sc.get(name, 'P'):<4} {v['n_images']:>4} {cells}")
+
+
+def criteria(table: dict) -> list[tuple[str, bool, str]]:
+    """The issue's done-when checks, outside the input, range bin "all"."""
+    o = {k: table[k]["outside"]["all"] for k in ROWS}
+    f, t, ip = o[FULL], o[TEACHER_P], o[IPB]
+    out = [
+        ("RMSE: full < IP-Basic", f["rmse"] < ip["rmse"], f"{f['rmse']:.3f} vs {ip['rmse']:.3f}"),
+        ("RMSE: full < MonoDepth2-P", f["rmse"] < t["rmse"], f"{f['rmse']:.3f} vs {t['rmse']:.3f}"),
+        ("d<1.25: full > IP-Basic", f["a1"] > ip["a1"], f"{f['a1']:.3f} vs {ip['a1']:.3f}"),
+        ("d<1.25: full > MonoDepth2-P", f["a1"] > t["a1"], f"{f['a1']:.3f} vs {t['a1']:.3f}"),
+        (
+            "RMSE: full <= 0.9 x MonoDepth2-P",
+            f["rmse"] <= 0.9 * t["rmse"],
+            f"ratio {f['rmse'] / t['rmse']:.3f}",
+        ),
+    ]
+    a, b, c = o["STN"], o["STN+PPG"], o[FULL]
+    out.append(
+        (
+            "ablation RMSE: STN > STN+PPG > full",
+            a["rmse"] > b["rmse"] > c["rmse"],
+            f"{a['rmse']:.3f} > {b['rmse']:.3f} > {c['rmse']:.3f}",
+        )
+    )
+    out.append(
+        (
+            "ablation d<1.25: STN < STN+PPG < full",
+            a["a1"] < b["a1"] < c["a1"],
+            f"{a['a1']:.3f} < {b['a1']:.3f} < {c['a1']:.3f}",
+        )
+    )
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="cpu", choices=["tiny", "cpu", "paper"])
+    ap.add_argument("--caps", type=Path, default=Path("/tmp/h6/caps"))
+    ap.add_argument("--work", type=Path, default=Path("/tmp/h6"), help="dataset, runs and logs")
+    ap.add_argument("--ds", type=Path, default=None, help="dataset folder (default WORK/ds_bench)")
+    ap.add_argument("--run", type=Path, default=None, help="run folder (default WORK/run_PRESET)")
+    ap.add_argument("--train-seeds", default="2,3,4,5,6,8")
+    ap.add_argument("--test-seeds", default="11,12,13")
+    ap.add_argument("--calibrate-train", action="store_true")
+    ap.add_argument("--min-test-frames", type=int, default=50)
+    ap.add_argument("--test-stride", type=int, default=1, help="score every k-th test frame")
+    ap.add_argument("--workers", type=int, default=1, help="lead-build-dataset workers")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (training, eval)")
+    ap.add_argument("--set", action="append", default=[], help="config override KEY=VALUE")
+    ap.add_argument("--config-json", default=None, help="config overrides as one JSON object")
+    ap.add_argument("--no-build", action="store_true", help="use the dataset folder as it is")
+    ap.add_argument("--eval-only", action="store_true", help="score the run's model.pt as it is")
+    ap.add_argument("--max-test", type=int, default=None, help="score at most this many frames")
+    args = ap.parse_args()
+    train_seeds, test_seeds = _seeds(args.train_seeds), _seeds(args.test_seeds)
+    if set(train_seeds) & set(test_seeds):
+        raise SystemExit("bench_lead: a seed cannot be both a train and a test seed")
+    ds = args.ds or args.work / "ds_bench"
+    run = args.run or args.work / f"run_{args.preset}"
+
+    import torch
+
+    from dataset.store import DatasetReader
+    from model.config import eval_config, train_config
+    from model.data import SubsetSource, with_neighbours
+    from model.evaluate import evaluate, write_outputs
+    from model.inference import load_checkpoint
+    from model.train import latest_checkpoint, train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"bench_lead: {time.strftime('%H:%M:%S')} preset {args.preset}", flush=True)
+    calib = set(test_seeds) | (set(train_seeds) if args.calibrate_train else set())
+    caps = prepare_captures(args.caps, train_seeds + test_seeds, calib, args.work)
+    t0 = time.perf_counter()
+    if not args.no_build:
+        _sh(
+            [str(BIN / "lead-build-dataset"), *map(str, caps), "--out", str(ds),
+             "--workers", str(args.workers)],
+            args.work / "logs" / "build.log",
+        )  # fmt: skip
+    print(f"  dataset {ds} ready ({time.perf_counter() - t0:.0f} s)", flush=True)
+    train_caps = {f"s{s}" for s in train_seeds}
+    test_caps = {f"s{s}" for s in test_seeds}
+    train_src = with_neighbours(
+        subset(DatasetReader(ds, "train"), lambda r: r.source.capture in train_caps)
+    )
+    test_src = subset(DatasetReader(ds, "test"), lambda r: r.source.capture in test_caps)
+    if args.test_stride > 1:  # a station's frames are near-duplicates (the vehicle stands)
+        test_src = SubsetSource(test_src, list(range(0, len(test_src), args.test_stride)))
+    print(
+        f"  train frames {len(train_src)} (seeds {train_seeds}); "
+        f"test frames {len(test_src)} (held-out seeds {test_seeds})",
+        flush=True,
+    )
+    if len(test_src) < args.min_test_frames:
+        raise SystemExit(
+            f"bench_lead: only {len(test_src)} test frames (< {args.min_test_frames}); "
+            "add held-out seeds with --test-seeds"
+        )
+    overrides = _parse_set(args.set)
+    if args.config_json:
+        from model.config import _merge
+
+        overrides = _merge(overrides, json.loads(args.config_json))
+    if args.threads:
+        overrides.setdefault("threads", args.threads)
+    cfg = train_config(args.preset, overrides)
+    wall = cpu = None
+    if not args.eval_only:
+        resume = latest_checkpoint(run) is not None
+        if resume and (run / "config.json").exists():
+            saved = json.loads((run / "config.json").read_text())
+            if saved != cfg.model_dump(mode="json"):
+                raise SystemExit(f"bench_lead: {run} holds a run of another config; pick --run")
+        total = cfg.optim.teacher_steps + cfg.optim.generator_steps
+        last = [time.perf_counter()]
+
+        def tick(p) -> None:
+            now = time.perf_counter()
+            if p.step % 50 == 0 or p.step == total or now - last[0] > 120:
+                last[0] = now
+                losses = " ".join(f"{k}={v:.4g}" for k, v in p.losses.items())
+                print(f"  [{time.strftime('%H:%M:%S')}] {p.phase} {p.step}/{total} {losses}",
+                      flush=True)  # fmt: skip
+
+        print(
+            f"  training {run} ({total} steps, {cfg.data.height}x{cfg.data.width}, "
+            f"{torch.get_num_threads()} threads{', resumed' if resume else ''})",
+            flush=True,
+        )
+        w0, c0 = time.perf_counter(), time.process_time()
+        train(cfg, train_src, run, resume=resume, callback=tick)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        (run / "bench_time.json").write_text(json.dumps({"wall_s": wall, "cpu_s": cpu}) + "\n")
+    elif (run / "bench_time.json").exists():
+        t = json.loads((run / "bench_time.json").read_text())
+        wall, cpu = t["wall_s"], t["cpu_s"]
+    model = load_checkpoint(run / "model.pt")
+    ecfg = eval_config({"max_samples": args.max_test, "n_panels": 4})
+    e0 = time.perf_counter()
+    result = evaluate(model, test_src, ecfg, out_dir=run / "eval")
+    write_outputs(result, run / "eval")
+    print(f"  evaluated {result.n_images} frames in {time.perf_counter() - e0:.0f} s; "
+          f"tables in {run / 'eval'}")  # fmt: skip
+    print_table(result.table, "outside", "Region: only pixels outside the partial-depth input")
+    print_table(result.table, "all", "Region: all valid ground truth")
+    if wall is not None:
+        load = os.getloadavg()[0]
+        print(
+            f"\ntrain time: {wall / 60:.1f} min wall, {cpu / 60:.1f} min CPU "
+            f"({cfg.threads or torch.get_num_threads()} threads; load average now {load:.2f})"
+        )
+    t, f = result.table[TEACHER_P]["outside"]["all"], result.table[FULL]["outside"]["all"]
+    print(f"peer: MonoDepth2-P RMSE {t['rmse']:.3f} m; full model / MonoDepth2-P = "
+          f"{f['rmse'] / t['rmse']:.3f}")  # fmt: skip
+    checks = criteria(result.table)
+    print("\ncriteria (outside the input, range bin all):")
+    for name, ok, detail in checks:
+        print(f"  {'PASS' if ok else 'FAIL'}  {name:<40} {detail}")
+    ok = all(c[1] for c in checks)
+    print(f"\nbench_lead: {'PASS' if ok else 'FAIL'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
