@@ -786,6 +786,15 @@ class Executor(Protocol):
     def run(self, tasks: Iterable, ds: str, cfg: BuildConfig) -> Iterator[TaskResult]: ...
 
 
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _one_opencv_thread() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
 class LocalExecutor:
     """In-process for one worker; otherwise a pool of spawned processes (no fork: the parent
     may hold threads, e.g. a progress bar). At most `workers * in_flight` tasks are pending, so
@@ -800,7 +809,14 @@ class LocalExecutor:
                 yield run_task(t, ds, cfg)
             return
         ctx = multiprocessing.get_context("spawn")
-        pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
+        # one library thread per worker: OpenMP/BLAS (read from the environment when a spawned
+        # worker loads them) and OpenCV would otherwise each take every core, and N workers
+        # oversubscribe the machine N times over
+        saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+        os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))
+        pool = cf.ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=ctx, initializer=_one_opencv_thread
+        )
         try:
             pending: set[cf.Future] = set()
             it = iter(tasks)
@@ -825,6 +841,11 @@ class LocalExecutor:
             ) from None
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
 
 
 class RayExecutor:
