@@ -22,3 +22,15 @@ step "3. Calibrate: align each VZ-2000 scan to the accumulated Tele-15 sweeps (p
 lead-calibrate "$OUT/capture" || [ $? -eq 1 ]
 echo "QA pictures (the TLS over a camera frame, residual histograms): $OUT/capture/qa/"
 ls "$OUT/capture/qa/"
+
+step "4. Build the dataset: partial depth, ground truth from the aligned scans, the dataset card"
+lead-build-dataset "$OUT/capture" --out "$OUT/dataset" --workers 2
+echo "dataset card: $OUT/dataset/card.md (pictures in $OUT/dataset/card/)"
+sed -n '1,40p' "$OUT/dataset/card.md"
+
+step "5. Train the LEAD extender, preset tiny (teacher STN, then generator PPG)"
+lead-train "$OUT/dataset" --out "$OUT/run" --preset tiny
+
+step "6. Evaluate: the paper's metrics, ablations and baselines, uncertainty (AUSE), panels"
+lead-eval "$OUT/run/model.pt" "$OUT/dataset" --out "$OUT/eval"
+echo "tables: $OUT/eval/results.md, panels: $OUT/eval/panels/"
