@@ -719,22 +719,25 @@ def _print_simulate_summary(result) -> None:
 # --- lead-train / lead-eval (model/) ---------------------------------------------------------
 
 
-def _load_config_file(path) -> dict:
-    """A YAML (or JSON) mapping of config overrides."""
+def _load_config_file(path, error: type[Exception] | None = None) -> dict:
+    """A YAML (or JSON) file of settings as a mapping ({} when empty); `error` (default
+    ModelError) is raised with a one-line message when it is not valid YAML or not a mapping."""
     from pathlib import Path
 
     import yaml
 
-    from model.errors import ModelError
-
+    if error is None:
+        from model.errors import ModelError as error
     try:
         data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
     except yaml.YAMLError as err:
-        raise ModelError(f"{path}: not valid YAML ({err})") from None
+        raise error(f"{path}: not valid YAML ({' '.join(str(err).split())})") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a text file") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ModelError(f"{path}: expected a mapping of config keys, got {type(data).__name__}")
+        raise error(f"{path}: expected a mapping of settings, got {type(data).__name__}")
     return data
 
 
@@ -936,21 +939,11 @@ def build_dataset_main(argv: Sequence[str] | None = None) -> int:
 
 
 def _build_dataset_config(args: argparse.Namespace):
-    import yaml
     from pydantic import ValidationError
 
     from dataset.build import BuildConfig, BuildError
 
-    data: dict = {}
-    if args.config:
-        from pathlib import Path
-
-        try:
-            data = yaml.safe_load(Path(args.config).read_text(encoding="utf-8")) or {}
-        except yaml.YAMLError as err:
-            raise BuildError(f"{args.config}: not valid YAML ({err})") from None
-        if not isinstance(data, dict):
-            raise BuildError(f"{args.config}: expected a mapping of settings")
+    data = _load_config_file(args.config, BuildError) if args.config else {}
     for key in ("workers", "executor"):
         if getattr(args, key) is not None:
             data[key] = getattr(args, key)
@@ -1083,24 +1076,12 @@ def calibrate_main(argv: Sequence[str] | None = None) -> int:
 
 
 def _calibrate_config(path):
-    from pathlib import Path
-
-    import yaml
-
     from dataset.calibrate import config_from_dict
     from dataset.errors import CalibrationFileError
 
     if path is None:
         return config_from_dict(None)
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-    except yaml.YAMLError as err:
-        raise CalibrationFileError(
-            f"{path}: not valid YAML ({' '.join(str(err).split())})"
-        ) from None
-    except UnicodeDecodeError:
-        raise CalibrationFileError(f"{path}: not a text file") from None
-    return config_from_dict({} if data is None else data, str(path))
+    return config_from_dict(_load_config_file(path, CalibrationFileError), str(path))
 
 
 def _calibrate(args: argparse.Namespace) -> int:

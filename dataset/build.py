@@ -527,10 +527,10 @@ def _motion(task: LeadTask, scan: _Scan, pts_cam: np.ndarray, gt: np.ndarray, g)
 def _station_motion(
     frames: tuple[str, ...], frame_times_ns: tuple[int, ...], bayer: str | None,
     raw: Intrinsics, intr: Intrinsics, abs_threshold: float, rel_threshold: float,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:  # fmt: skip
     """(paths of the frames read, their times (K,) int64 on the LiDAR clock, and their
-    `dataset.render.motion_masks` (K, H, W)) of a station's frames in the stored camera, cached per worker: a station's frames share it. A
-    frame that cannot be read is left out."""
+    `dataset.render.motion_masks` (K, H, W)) of a station's frames in the stored camera,
+    cached per worker: a station's frames share it. A frame that cannot be read is left out."""
     from rig.camera import read_image, undistort_image
 
     images, times, used = [], [], []

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dataset.store import atomic_write
 from model import metrics as M
 from model.baselines import ip_basic_extend
 from model.config import EvalConfig
@@ -247,22 +247,11 @@ def panel_image(
     return np.concatenate(out, axis=1)
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def write_panel(path: Path, image, partial, pred, gt, unc) -> Path:
     ok, buf = cv2.imencode(".png", panel_image(image, partial, pred, gt, unc))
     if not ok:
         raise ModelError(f"could not encode the panel for {path}")
-    _write_bytes(path, buf.tobytes())
+    atomic_write(path, buf.tobytes())
     return path
 
 
@@ -347,7 +336,7 @@ def write_outputs(result: EvalResult, out_dir: Path) -> list[Path]:
     """results.md, results.json (the table) and sparsification.json into out_dir."""
     out_dir = Path(out_dir)
     paths = [out_dir / "results.md", out_dir / "results.json", out_dir / "sparsification.json"]
-    _write_bytes(paths[0], to_markdown(result).encode())
-    _write_bytes(paths[1], (json.dumps(table_json(result), indent=2) + "\n").encode())
-    _write_bytes(paths[2], (json.dumps(_clean(result.sparsification), indent=2) + "\n").encode())
+    atomic_write(paths[0], to_markdown(result).encode())
+    atomic_write(paths[1], (json.dumps(table_json(result), indent=2) + "\n").encode())
+    atomic_write(paths[2], (json.dumps(_clean(result.sparsification), indent=2) + "\n").encode())
     return paths

@@ -18,6 +18,7 @@ one-forward-one-backward hooks do not cover). Only rank 0 writes.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -30,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dataset.store import atomic_write
 from model.config import TrainConfig
 from model.data import FrameDataset, SampleSource, StepBatches, make_loader, with_neighbours
 from model.errors import ModelError
@@ -352,13 +354,9 @@ def latest_checkpoint(out_dir: Path) -> Path | None:
 
 def save_atomic(obj: dict, path: Path) -> None:
     """torch.save to a temporary name in the same folder, then rename: never a partial file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write(path, buf.getvalue())
 
 
 def load_state(path: Path, device: torch.device | str = "cpu") -> dict:
@@ -459,8 +457,9 @@ def train(
         start = int(state["step"])
     if dist.rank == 0:
         checkpoint_dir(out_dir).mkdir(parents=True, exist_ok=True)
-        _write_text_atomic(
-            out_dir / "config.json", json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n"
+        atomic_write(
+            out_dir / "config.json",
+            (json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n").encode(),
         )
     # Self-supervision needs t-1 and t+1: a drive's first and last frames are left out.
     source = with_neighbours(source)
@@ -498,16 +497,6 @@ def train(
             logger.close()
         if dist.owns_group:
             torch.distributed.destroy_process_group()
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _start_generator(models: LeadModels) -> None:
