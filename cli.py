@@ -1044,7 +1044,7 @@ def _build_summary(summary) -> None:
 
 def calibrate_main(argv: Sequence[str] | None = None) -> int:
     """lead-calibrate CAPTURE [--json] [--config FILE] [--dump-config] [--station NAME ...]
-    [--refine-extrinsic]"""
+    [--[no-]refine-extrinsic]"""
     parser = _parser(
         "lead-calibrate",
         "Align every TLS station of a capture: the Tele-15 points of the station's window\n"
@@ -1067,9 +1067,12 @@ def calibrate_main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument(
         "--refine-extrinsic",
-        action="store_true",
-        help="refine T_cam_lidar from the accepted stations' frames (edge alignment); applied "
-        "only when it raises the score enough",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="refine T_cam_lidar from the accepted stations' frames (mutual information of "
+        "the scan's reflectance and the image; edge alignment for scans without reflectance); "
+        "applied only when it raises the score enough (default: the config's "
+        "refine_extrinsic, on)",
     )
     _add_version(parser)
     return _run(_calibrate, parser, argv)

@@ -174,6 +174,25 @@ def _breakdown(capture: Path, frame: str, stages: dict, task, views: dict) -> di
     return out
 
 
+def _extrinsic_error(capture: Path, calib: CaptureCalibration) -> None:
+    """calibration.yaml's T_cam_lidar (refined or not) and rig.yaml's, against the truth."""
+    from rig.capture import open_capture
+    from rig.geometry import invert, log_se3
+
+    true = truth_calibration(capture).T_cam_lidar
+
+    def err(T):
+        xi = log_se3(np.asarray(T) @ invert(true))
+        return (
+            f"{np.degrees(np.linalg.norm(xi[3:])):.3f} deg / {np.linalg.norm(xi[:3]) * 1e3:.1f} mm"
+        )
+
+    print(
+        f"  {capture.name}: T_cam_lidar against the truth: {err(calib.T_cam_lidar)} "
+        f"(rig.yaml's: {err(open_capture(capture).T_cam_lidar)})"
+    )
+
+
 def _score_captures(captures, poses: str, workers: int, cfg: BuildConfig) -> None:
     pooled_gt, pooled_truth, counts = [], [], {}
     views: dict = {}
@@ -185,6 +204,8 @@ def _score_captures(captures, poses: str, workers: int, cfg: BuildConfig) -> Non
                 print(f"  {cap.name}: no {CALIBRATION_FILE} (run: lead-calibrate {cap}): skipped")
                 continue
             calib = load_calibration(cap)
+            if poses == "calibrated":
+                _extrinsic_error(cap, calib)
             if poses == "registered":  # the scans' registration alone, with the true camera
                 exact = truth_calibration(cap)
                 stations = {

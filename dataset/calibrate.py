@@ -62,6 +62,11 @@ class CalibrateConfig(BaseModel):
     accumulate: AccumulateConfig = Field(default_factory=AccumulateConfig)
     registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
     qa: QaConfig = Field(default_factory=QaConfig)
+    # Refine T_cam_lidar from the accepted stations' frames (`dataset.extrinsic`; applied only
+    # when it raises the score enough). On by default: a factory extrinsic off by 0.1 degree of
+    # pitch (~1 px) already puts the ground truth of the far ground 0.8 % off (issue 5's demo
+    # streets), and the stations give what it needs for free.
+    refine_extrinsic: bool = True
     refine: RefineConfig = Field(default_factory=RefineConfig)
     refine_frames_per_station: int = Field(default=4, ge=1)
 
@@ -126,11 +131,15 @@ def calibrate(
     cfg: CalibrateConfig | None = None,
     *,
     stations: list[str] | None = None,
-    refine_extrinsic: bool = False,
+    refine_extrinsic: bool | None = None,
     progress: Progress | None = None,
 ) -> CalibrationRun:
-    """Calibrate the stations of a capture (all, or `stations` by name). Writes nothing."""
+    """Calibrate the stations of a capture (all, or `stations` by name). Writes nothing.
+    refine_extrinsic: None takes `cfg.refine_extrinsic`; without an accepted station there is
+    nothing to refine from and T_cam_lidar stays as given."""
     cfg = cfg or CalibrateConfig()
+    if refine_extrinsic is None:
+        refine_extrinsic = cfg.refine_extrinsic
     tell = progress or (lambda station, step: None)
     cap = open_capture(capture_dir)
     names = _station_names(cap, stations)
@@ -140,7 +149,7 @@ def calibrate(
         data = collect(rec, windows, cfg.accumulate)
     results = tuple(_station(cap, name, data[name], cfg, tell) for name in names)
     T_cam_lidar, refinement = cap.T_cam_lidar, None
-    if refine_extrinsic:
+    if refine_extrinsic and any(r.accepted for r in results):
         tell("*", "refining T_cam_lidar")
         refinement = refine_T_cam_lidar(cap, results, cfg)
         T_cam_lidar = refinement.T_cam_lidar
@@ -198,16 +207,22 @@ def station_frames(cap: Capture, window_ns, limit: int | None = None) -> list[in
 def refine_T_cam_lidar(cap: Capture, results, cfg: CalibrateConfig) -> Refinement:
     """Refine cap's T_cam_lidar from the accepted stations' frames (`dataset.extrinsic`)."""
     frames = FrameFolder(cap.camera_frames, bayer=cap.rig.camera.bayer)
+    accepted = [s for s in results if s.accepted]
+    refine_cfg = cfg.refine
+    if refine_cfg.method == "mi" and any(st.scan.intensity is None for st in accepted):
+        # a scan without reflectance (XYZ, some PLY/PCD files) has only its geometry to offer
+        refine_cfg = refine_cfg.model_copy(update={"method": "edges"})
     prepared = []
-    for st in (s for s in results if s.accepted):
+    for st in accepted:
         pts = transform_points(st.alignment.T_lidar_tls, st.scan.points)
         for i in station_frames(cap, st.accumulated.window_ns, cfg.refine_frames_per_station):
+            image = frames.load(i)
             prepared.append(
-                prepare(frames.load(i), pts, cap.intrinsics, cap.T_cam_lidar, cfg.refine)
+                prepare(image, pts, cap.intrinsics, cap.T_cam_lidar, refine_cfg, st.scan.intensity)
             )
     if not prepared:
         raise StationError("--refine-extrinsic needs at least one accepted station")
-    return refine(prepared, cap.intrinsics, cap.T_cam_lidar, cfg.refine)
+    return refine(prepared, cap.intrinsics, cap.T_cam_lidar, refine_cfg)
 
 
 # --- outputs --------------------------------------------------------------------------------
@@ -261,9 +276,15 @@ def station_entry(st: StationResult, root: Path) -> cf.StationEntry:
     )
 
 
+REFINEMENT_METHODS = {
+    "mi": "mutual information (TLS reflectance vs image grey levels)",
+    "edges": "edge alignment (TLS depth edges vs Canny image edges)",
+}
+
+
 def refinement_entry(r: Refinement) -> cf.RefinementEntry:
     return cf.RefinementEntry(
-        method="edge alignment (TLS depth edges vs Canny image edges)",
+        method=REFINEMENT_METHODS[r.method],
         applied=r.applied,
         reason=r.reason,
         score_before=r.score_before,

@@ -1,15 +1,19 @@
 """Targetless refinement of the camera-LiDAR extrinsic `T_cam_lidar` from calibrated stations:
-depth edges of the (aligned, dense) TLS scan against edges of the camera images (the edge
-alignment score of Levinson & Thrun, RSS 2013).
+the (aligned, dense) TLS scan of each station against the camera frames taken there.
 
-For each station frame: the image's Canny edges give an attraction map exp(-d / tau) (d: the
-distance to the nearest edge, pixels); the scan, brought into the LiDAR frame with the
-station's `T_lidar_tls` and rendered at the starting extrinsic, gives its depth-discontinuity
-points (the near side of each jump) with a weight. The score is the weighted mean attraction of
-those points projected with a candidate extrinsic; Nelder-Mead maximises it over a 6-vector
-twist `xi` (`T = exp(xi) @ T_cam_lidar`, camera frame). The uncertainty is the spread of the
-optimum over bootstrap resamples of the edge points. The refinement is applied only when it
-raises the score by `min_gain`.
+Two scores, maximised by Nelder-Mead over a 6-vector twist `xi` (`T = exp(xi) @ T_cam_lidar`,
+camera frame; by default its rotation part only):
+- "mi" (default): the mutual information between the scan's reflectance and the image's grey
+  levels at the scan points the camera sees (Pandey et al., AAAI 2012), coarse to fine over
+  blurred copies of the image. Both see the same materials, so the statistical dependence is
+  sharpest where every point samples its own surface: on the simulated demo streets it recovers
+  a 0.1 degree error to ~0.03 degree, about a third of a pixel.
+- "edges": depth edges of the scan (the near side of each jump, rendered at the starting
+  extrinsic) against an attraction map exp(-d / tau) of the image's Canny edges (the edge
+  alignment of Levinson & Thrun, RSS 2013). It needs no reflectance, and is what a scan without
+  intensity gets, but its own bias is ~0.1 degree at 480 px.
+The uncertainty is the spread of the optimum over bootstrap resamples of the points. The
+refinement is applied only when it raises the score by `min_gain`.
 """
 
 from __future__ import annotations
@@ -19,10 +23,11 @@ from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from dataset.errors import DatasetError
 from dataset.qa import inverse_depth_image
+from dataset.render import zbuffer
 from rig.camera import Intrinsics, project
 from rig.geometry import (
     exp_se3,
@@ -52,11 +57,40 @@ class RefineConfig(BaseModel):
     dof: Literal["rotation", "full"] = "rotation"
     max_evaluations: int = Field(default=600, ge=10)
     bootstrap: int = Field(default=8, ge=2)
-    # relative score gain to apply it: the score's own bias is ~0.1 degree (simulated 480 px
-    # images), so smaller gains come from a good extrinsic and are left alone
-    min_gain: float = Field(default=0.10, ge=0)
+    # relative score gain to apply it (None: the method's own, see `gain_to_apply`). The edge
+    # score's own bias is ~0.1 degree (simulated 480 px images), so its smaller gains come from
+    # a good extrinsic and are left alone.
+    min_gain: float | None = Field(default=None, ge=0)
     max_edge_points: int = Field(default=20_000, ge=100)
+    method: Literal["mi", "edges"] = "mi"
+    # mutual information: (image blur sigma px, Nelder-Mead's first step deg) per level, coarse
+    # to fine; the reflectance and grey-level histogram bins; the scan points scored per frame
+    mi_levels: tuple[tuple[float, float], ...] = ((4.0, 1.0), (1.5, 0.3), (0.0, 0.1))
+    mi_bins: int = Field(default=32, ge=4, le=256)
+    mi_max_range_m: float = Field(default=300.0, gt=0)
+    mi_max_points: int = Field(default=200_000, ge=100)
+    # an optimum that moves by more than this over bootstrap resamples (one sigma, any axis) is
+    # not trusted, whatever its gain
+    max_std_deg: float = Field(default=0.3, gt=0)
     seed: int = 0
+
+    @model_validator(mode="after")
+    def _levels(self) -> RefineConfig:
+        if not self.mi_levels or any(b < 0 or st <= 0 for b, st in self.mi_levels):
+            raise ValueError(
+                f"mi_levels must be (blur_px >= 0, step_deg > 0) pairs, got {self.mi_levels}"
+            )
+        return self
+
+    @property
+    def gain_to_apply(self) -> float:
+        """min_gain, or the method's own. MI: any gain. Its optimum is the estimate; no gain
+        threshold tells a good start from a bad one, since from the true extrinsic the MI still
+        gains 0.3-0.9 % (its own bias, <= 0.04 degree) and from a 0.1 degree error 0.8-7.4 %
+        (simulated demo streets, seeds 11-13)."""
+        if self.min_gain is not None:
+            return self.min_gain
+        return 0.0 if self.method == "mi" else 0.10
 
 
 @dataclass(frozen=True)
@@ -67,6 +101,21 @@ class EdgeFrame:
     attraction: np.ndarray
     points_lidar: np.ndarray
     weights: np.ndarray
+
+
+@dataclass(frozen=True)
+class MiFrame:
+    """One frame prepared for the mutual information: the scan points the camera sees (K, 3),
+    LiDAR frame, their reflectance bins (K,) int64 (ranks, so the file's unit does not matter),
+    and the grey image (H, W) float32 in [0, 256) at each level's blur."""
+
+    points_lidar: np.ndarray
+    bins: np.ndarray
+    greys: tuple[np.ndarray, ...]
+
+    @property
+    def weights(self) -> np.ndarray:  # one per point, as EdgeFrame's (for the bootstrap)
+        return np.ones(len(self.bins), np.float32)
 
 
 @dataclass(frozen=True)
@@ -83,6 +132,7 @@ class Refinement:
     frames: int
     std_rotation_deg: np.ndarray
     std_translation_m: np.ndarray
+    method: str = "mi"
 
     @property
     def T_cam_lidar(self) -> np.ndarray:
@@ -137,7 +187,57 @@ def depth_edges(points_lidar, intrinsics: Intrinsics, T_cam_lidar, cfg: RefineCo
     return points_lidar[keep], np.clip(jump[v, u][visible & strong], 0, 1)
 
 
-def prepare(image, points_lidar, intrinsics, T_cam_lidar, cfg: RefineConfig) -> EdgeFrame:
+def _grey(image: np.ndarray) -> np.ndarray:
+    grey = (
+        image if image.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    )
+    if grey.dtype == np.uint16:
+        return (grey.astype(np.float32) / 256.0).astype(np.float32)
+    return grey.astype(np.float32)
+
+
+def seen_points(points_lidar, intrinsics: Intrinsics, T_cam_lidar, max_range_m: float):
+    """Indices of the points the camera sees at `T_cam_lidar`: in the image, within
+    `max_range_m`, and the nearest of their pixel (within 1 %). Which points hide which depends on
+    the camera's position, not its rotation, so the set holds for the small rotations the
+    refinement tries."""
+    cam = transform_points(T_cam_lidar, points_lidar).astype(np.float32)
+    zb = zbuffer(intrinsics, cam, z_min=0.5, z_max=max_range_m)
+    proj = project(intrinsics, cam)
+    pix = np.round(proj.uv)
+    ok = np.isfinite(pix).all(axis=1)
+    w, h = intrinsics.size
+    ok[ok] &= (pix[ok, 0] >= 0) & (pix[ok, 0] < w) & (pix[ok, 1] >= 0) & (pix[ok, 1] < h)
+    idx = np.flatnonzero(ok)
+    z = proj.z[idx]
+    nearest = zb[pix[idx, 1].astype(np.int64), pix[idx, 0].astype(np.int64)]
+    return idx[(z <= max_range_m) & (np.abs(z - nearest) <= 0.01 * nearest)]
+
+
+def prepare_mi(image, points_lidar, intensity, intrinsics, T_cam_lidar, cfg: RefineConfig):
+    """One frame for the mutual information (see `MiFrame`). intensity: (N,) the scan's
+    reflectance, any unit."""
+    idx = seen_points(points_lidar, intrinsics, T_cam_lidar, cfg.mi_max_range_m)
+    if len(idx) > cfg.mi_max_points:
+        idx = np.random.default_rng(cfg.seed).choice(idx, cfg.mi_max_points, replace=False)
+    values = np.asarray(intensity, dtype=np.float64)[idx]
+    ranks = np.empty(len(idx), np.int64)
+    ranks[np.argsort(values, kind="stable")] = np.arange(len(idx))
+    bins = ranks * cfg.mi_bins // max(len(idx), 1)
+    grey = _grey(image)
+    greys = tuple(
+        cv2.GaussianBlur(grey, (0, 0), blur) if blur > 0 else grey for blur, _ in cfg.mi_levels
+    )
+    return MiFrame(np.asarray(points_lidar, np.float64)[idx], bins.astype(np.int64), greys)
+
+
+def prepare(image, points_lidar, intrinsics, T_cam_lidar, cfg: RefineConfig, intensity=None):
+    """One station frame for `cfg.method`'s score: a MiFrame (needs the scan's `intensity`) or
+    an EdgeFrame."""
+    if cfg.method == "mi":
+        if intensity is None:
+            raise DatasetError("extrinsic refinement 'mi' needs the scan's reflectance; got none")
+        return prepare_mi(image, points_lidar, intensity, intrinsics, T_cam_lidar, cfg)
     points, weights = depth_edges(points_lidar, intrinsics, T_cam_lidar, cfg)
     if len(points) > cfg.max_edge_points:
         keep = np.random.default_rng(cfg.seed).choice(
@@ -147,7 +247,46 @@ def prepare(image, points_lidar, intrinsics, T_cam_lidar, cfg: RefineConfig) -> 
     return EdgeFrame(attraction_map(image, cfg), points, weights)
 
 
-def score(
+def _bilinear(img: np.ndarray, uv: np.ndarray):
+    """Samples of img (H, W) at uv (K, 2) pixels, and which uv lie inside (K,) bool.
+    (cv2.remap cannot take a K x 1 map of more than 32767 points.)"""
+    h, w = img.shape
+    x, y = uv[:, 0], uv[:, 1]
+    ok = np.isfinite(x) & np.isfinite(y) & (x >= 0) & (x < w - 1) & (y >= 0) & (y < h - 1)
+    x, y = x[ok], y[ok]
+    x0, y0 = x.astype(np.int64), y.astype(np.int64)
+    fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
+    top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
+    bottom = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy, ok
+
+
+def mutual_information(a: np.ndarray, b: np.ndarray, bins: int) -> float:
+    """MI (nats) of two (K,) int arrays of bins in [0, bins), from their joint histogram."""
+    joint = np.bincount(a * bins + b, minlength=bins * bins).reshape(bins, bins)
+    p = joint / max(joint.sum(), 1)
+    outer = p.sum(axis=1, keepdims=True) @ p.sum(axis=0, keepdims=True)
+    nz = p > 0
+    return float(np.sum(p[nz] * np.log(p[nz] / outer[nz])))
+
+
+def mi_score(frames: list[MiFrame], intrinsics, T_cam_lidar, picks=None, level: int = -1,
+             bins: int = 32) -> float:  # fmt: skip
+    """Mean over frames of the MI between the points' reflectance bins and the grey level
+    (same number of bins over [0, 256)) where they project with `T_cam_lidar`."""
+    total = 0.0
+    for i, f in enumerate(frames):
+        pts, rb = (f.points_lidar, f.bins) if picks is None else (
+            f.points_lidar[picks[i]], f.bins[picks[i]])  # fmt: skip
+        grey, ok = _bilinear(
+            f.greys[level], project(intrinsics, transform_points(T_cam_lidar, pts)).uv
+        )
+        gb = np.clip((grey * (bins / 256.0)).astype(np.int64), 0, bins - 1)
+        total += mutual_information(rb[ok], gb, bins)
+    return total / len(frames)
+
+
+def edge_score(
     frames: list[EdgeFrame], intrinsics: Intrinsics, T_cam_lidar: np.ndarray, picks=None
 ) -> float:
     """Weighted mean attraction of the edge points projected with `T_cam_lidar` (points that
@@ -160,60 +299,92 @@ def score(
             else (f.points_lidar[picks[i]], f.weights[picks[i]])
         )
         uv = project(intrinsics, transform_points(T_cam_lidar, pts)).uv
-        ok = np.isfinite(uv).all(axis=1)
-        vals = np.zeros(len(pts), np.float32)
-        if ok.any():
-            m = cv2.remap(f.attraction, uv[ok, 0].astype(np.float32)[:, None],
-                          uv[ok, 1].astype(np.float32)[:, None], cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)  # fmt: skip
-            vals[ok] = m[:, 0]
-        total += float(np.sum(w * vals))
+        vals, ok = _bilinear(f.attraction, uv)
+        total += float(np.sum(w[ok] * vals))
         weight += float(np.sum(w))
     return total / weight if weight > 0 else 0.0
 
 
-def _maximise(frames, intrinsics, T0, cfg: RefineConfig, picks=None) -> np.ndarray:
+def score(frames, intrinsics: Intrinsics, T_cam_lidar: np.ndarray, picks=None, level=-1,
+          bins: int = 32) -> float:  # fmt: skip
+    """The frames' score at `T_cam_lidar` (MI for MiFrames, edge attraction for EdgeFrames)."""
+    if isinstance(frames[0], MiFrame):
+        return mi_score(frames, intrinsics, T_cam_lidar, picks, level, bins)
+    return edge_score(frames, intrinsics, T_cam_lidar, picks)
+
+
+def _nelder_mead(cost, n: int, steps: np.ndarray, max_evaluations: int) -> np.ndarray:
     from scipy.optimize import minimize
 
+    simplex = np.vstack([np.zeros(n), np.diag(steps)])
+    res = minimize(cost, np.zeros(n), method="Nelder-Mead",
+                   options={"initial_simplex": simplex, "maxfev": max_evaluations,
+                            "xatol": 1e-6, "fatol": 1e-7})  # fmt: skip
+    return res.x
+
+
+def _maximise(frames, intrinsics, T0, cfg: RefineConfig, picks=None, fine_only=False):
     full = cfg.dof == "full"
 
     def twist(x):
         return x if full else np.r_[np.zeros(3), x]
 
+    def steps(step_deg):
+        rot = np.full(3, np.radians(step_deg))
+        return np.r_[np.full(3, cfg.step_m * step_deg / cfg.step_deg), rot] if full else rot
+
+    T = T0
+    if isinstance(frames[0], MiFrame):
+        levels = list(enumerate(cfg.mi_levels))
+        for k, (_, step_deg) in levels[-1:] if fine_only else levels:
+
+            def cost(x, k=k, T=T):
+                return -mi_score(frames, intrinsics, exp_se3(twist(x)) @ T, picks, k, cfg.mi_bins)
+
+            x = _nelder_mead(cost, 6 if full else 3, steps(step_deg), cfg.max_evaluations)
+            T = exp_se3(twist(x)) @ T
+        return T
+
     def cost(x):
-        return -score(frames, intrinsics, exp_se3(twist(x)) @ T0, picks)
+        return -edge_score(frames, intrinsics, exp_se3(twist(x)) @ T0, picks)
 
-    steps = np.full(3, np.radians(cfg.step_deg))
-    steps = np.r_[np.full(3, cfg.step_m), steps] if full else steps
-    simplex = np.vstack([np.zeros(len(steps)), np.diag(steps)])
-    res = minimize(cost, np.zeros(len(steps)), method="Nelder-Mead",
-                   options={"initial_simplex": simplex, "maxfev": cfg.max_evaluations,
-                            "xatol": 1e-6, "fatol": 1e-7})  # fmt: skip
-    return exp_se3(twist(res.x)) @ T0
+    x = _nelder_mead(cost, 6 if full else 3, steps(cfg.step_deg), cfg.max_evaluations)
+    return exp_se3(twist(x)) @ T0
 
 
-def refine(frames: list[EdgeFrame], intrinsics: Intrinsics, T_cam_lidar: np.ndarray,
+def refine(frames: list, intrinsics: Intrinsics, T_cam_lidar: np.ndarray,
            cfg: RefineConfig) -> Refinement:  # fmt: skip
-    """Maximise the edge score from `T_cam_lidar`; apply when it gains `min_gain`."""
+    """Maximise the score from `T_cam_lidar`; apply when it gains `cfg.gain_to_apply`."""
     frames = [f for f in frames if len(f.weights)]
     if not frames:
-        raise DatasetError("extrinsic refinement: no station frame shows a depth edge of the scan")
-    before = score(frames, intrinsics, T_cam_lidar)
+        raise DatasetError(
+            "extrinsic refinement: no station frame shows "
+            + ("a scan point" if cfg.method == "mi" else "a depth edge of the scan")
+        )
+    mi = isinstance(frames[0], MiFrame)
+    before = score(frames, intrinsics, T_cam_lidar, bins=cfg.mi_bins)
     refined = _maximise(frames, intrinsics, T_cam_lidar, cfg)
-    after = score(frames, intrinsics, refined)
+    after = score(frames, intrinsics, refined, bins=cfg.mi_bins)
     rng = np.random.default_rng(cfg.seed)
     twists = []
     for _ in range(cfg.bootstrap):
         picks = [rng.integers(0, len(f.weights), len(f.weights)) for f in frames]
-        T_b = _maximise(frames, intrinsics, refined, cfg, picks)
+        T_b = _maximise(frames, intrinsics, refined, cfg, picks, fine_only=True)
         twists.append(_twist_between(refined, T_b))
     spread = np.std(np.array(twists), axis=0)
     gain = (after - before) / max(before, 1e-9)
-    applied = gain >= cfg.min_gain
-    reason = (
-        f"edge score {before:.4f} -> {after:.4f} ({gain:+.1%}), "
-        f"{'applied' if applied else f'kept the given extrinsic (gain below {cfg.min_gain:.0%})'}"
+    min_gain = cfg.gain_to_apply
+    std_deg = float(np.degrees(spread[3:]).max())
+    applied = gain > min_gain and std_deg <= cfg.max_std_deg
+    name = "mutual information" if mi else "edge score"
+    verdict = (
+        "applied"
+        if applied
+        else f"kept the given extrinsic (gain not above {min_gain:.0%})"
+        if gain <= min_gain
+        else f"kept the given extrinsic (bootstrap spread {std_deg:.3f} deg > {cfg.max_std_deg})"
     )
+    reason = f"{name} {before:.4f} -> {after:.4f} ({gain:+.1%}), {verdict}"
     return Refinement(
         T_cam_lidar_before=np.asarray(T_cam_lidar, dtype=np.float64),
         T_cam_lidar_refined=refined,
@@ -224,6 +395,7 @@ def refine(frames: list[EdgeFrame], intrinsics: Intrinsics, T_cam_lidar: np.ndar
         frames=len(frames),
         std_rotation_deg=np.degrees(spread[3:]),
         std_translation_m=spread[:3],
+        method="mi" if mi else "edges",
     )
 
 
