@@ -215,8 +215,13 @@ def refine_T_cam_lidar(cap: Capture, results, cfg: CalibrateConfig) -> Refinemen
     prepared = []
     for st in accepted:
         pts = transform_points(st.alignment.T_lidar_tls, st.scan.points)
-        for i in station_frames(cap, st.accumulated.window_ns, cfg.refine_frames_per_station):
-            image = frames.load(i)
+        images = [
+            frames.load(i)
+            for i in station_frames(cap, st.accumulated.window_ns, cfg.refine_frames_per_station)
+        ]
+        if refine_cfg.method == "mi":  # one still camera: its frames averaged into one
+            images = [images]
+        for image in images:
             prepared.append(
                 prepare(image, pts, cap.intrinsics, cap.T_cam_lidar, refine_cfg, st.scan.intensity)
             )

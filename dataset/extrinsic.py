@@ -215,8 +215,10 @@ def seen_points(points_lidar, intrinsics: Intrinsics, T_cam_lidar, max_range_m: 
 
 
 def prepare_mi(image, points_lidar, intensity, intrinsics, T_cam_lidar, cfg: RefineConfig):
-    """One frame for the mutual information (see `MiFrame`). intensity: (N,) the scan's
-    reflectance, any unit."""
+    """One frame for the mutual information (see `MiFrame`). image: one frame, or a list of
+    frames of the same still camera (their grey levels are averaged: less noise, and one set of
+    points to score instead of one per frame). intensity: (N,) the scan's reflectance, any
+    unit."""
     idx = seen_points(points_lidar, intrinsics, T_cam_lidar, cfg.mi_max_range_m)
     if len(idx) > cfg.mi_max_points:
         idx = np.random.default_rng(cfg.seed).choice(idx, cfg.mi_max_points, replace=False)
@@ -224,7 +226,8 @@ def prepare_mi(image, points_lidar, intensity, intrinsics, T_cam_lidar, cfg: Ref
     ranks = np.empty(len(idx), np.int64)
     ranks[np.argsort(values, kind="stable")] = np.arange(len(idx))
     bins = ranks * cfg.mi_bins // max(len(idx), 1)
-    grey = _grey(image)
+    images = image if isinstance(image, list | tuple) else [image]
+    grey = np.mean([_grey(im) for im in images], axis=0).astype(np.float32)
     greys = tuple(
         cv2.GaussianBlur(grey, (0, 0), blur) if blur > 0 else grey for blur, _ in cfg.mi_levels
     )
@@ -232,8 +235,9 @@ def prepare_mi(image, points_lidar, intensity, intrinsics, T_cam_lidar, cfg: Ref
 
 
 def prepare(image, points_lidar, intrinsics, T_cam_lidar, cfg: RefineConfig, intensity=None):
-    """One station frame for `cfg.method`'s score: a MiFrame (needs the scan's `intensity`) or
-    an EdgeFrame."""
+    """One station frame for `cfg.method`'s score: a MiFrame (needs the scan's `intensity`;
+    `image` may be a list of a still camera's frames, see `prepare_mi`) or an EdgeFrame (one
+    image)."""
     if cfg.method == "mi":
         if intensity is None:
             raise DatasetError("extrinsic refinement 'mi' needs the scan's reflectance; got none")
@@ -313,13 +317,13 @@ def score(frames, intrinsics: Intrinsics, T_cam_lidar: np.ndarray, picks=None, l
     return edge_score(frames, intrinsics, T_cam_lidar, picks)
 
 
-def _nelder_mead(cost, n: int, steps: np.ndarray, max_evaluations: int) -> np.ndarray:
+def _nelder_mead(cost, n: int, steps: np.ndarray, max_evaluations: int, xatol=1e-6, fatol=1e-7):
     from scipy.optimize import minimize
 
     simplex = np.vstack([np.zeros(n), np.diag(steps)])
     res = minimize(cost, np.zeros(n), method="Nelder-Mead",
                    options={"initial_simplex": simplex, "maxfev": max_evaluations,
-                            "xatol": 1e-6, "fatol": 1e-7})  # fmt: skip
+                            "xatol": xatol, "fatol": fatol})  # fmt: skip
     return res.x
 
 
@@ -341,7 +345,10 @@ def _maximise(frames, intrinsics, T0, cfg: RefineConfig, picks=None, fine_only=F
             def cost(x, k=k, T=T):
                 return -mi_score(frames, intrinsics, exp_se3(twist(x)) @ T, picks, k, cfg.mi_bins)
 
-            x = _nelder_mead(cost, 6 if full else 3, steps(step_deg), cfg.max_evaluations)
+            # 1e-5 rad is 0.0006 degree; MI moves by ~1e-3 per 0.01 degree near its peak
+            x = _nelder_mead(
+                cost, 6 if full else 3, steps(step_deg), cfg.max_evaluations, 1e-5, 1e-5
+            )
             T = exp_se3(twist(x)) @ T
         return T
 

@@ -190,13 +190,14 @@ def test_refinement_fixes_a_rough_extrinsic(run, capture, method):
     assert np.all(r.std_rotation_deg < 0.3)
 
 
-def test_mutual_information_refines_a_tenth_of_a_degree(run, capture):
-    """A factory-grade error (0.1 degree, ~1 px on the demo camera) is what the ground truth of
-    the far ground cannot stand: the MI brings pitch and yaw under 0.05 degree, and from the
-    true extrinsic they stay within it. Roll moves pixels least (0.2 px at this 192 px image's
-    border for 0.1 degree) and is left out."""
+def test_mutual_information_refines_a_fraction_of_a_degree(run, capture):
+    """A fraction of a degree (0.1 degree is ~1 px on the demo camera) is what the ground truth
+    of the far ground cannot stand: from 0.3 degree the MI brings pitch and yaw within 0.075
+    degree (a third of a pixel of this 192 x 128 camera), and from the true extrinsic they stay
+    within it. Roll moves pixels least (0.2 px at the image's border for 0.1 degree) and is
+    left out. (The demo camera's figures are in bench/bench_build.py's output.)"""
     T_true = np.array(load_truth(capture).T_cam_lidar)
-    for axis in ([0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.0]):
+    for axis in ([0.3, 0.0, 0.0], [0.0, 0.3, 0.0], [0.0, 0.0, 0.0]):
         start = make_T(rotation_from_axis_angle(np.radians(axis))) @ T_true
         cap = dataclasses.replace(
             run.capture, rig=run.capture.rig.model_copy(update={"T_cam_lidar": start.tolist()})
@@ -205,7 +206,7 @@ def test_mutual_information_refines_a_tenth_of_a_degree(run, capture):
         assert r.method == "mi" and r.applied, r.reason
         assert r.score_after > r.score_before
         pitch_yaw = np.degrees(log_se3(r.T_cam_lidar @ invert(T_true))[3:5])
-        assert np.all(np.abs(pitch_yaw) < 0.05), (axis, pitch_yaw, r.reason)
+        assert np.all(np.abs(pitch_yaw) < 0.075), (axis, pitch_yaw, r.reason)
 
 
 def test_a_scan_without_reflectance_is_refined_by_its_edges(run, capture):
