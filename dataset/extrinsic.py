@@ -6,14 +6,16 @@ camera frame; by default its rotation part only):
 - "mi" (default): the mutual information between the scan's reflectance and the image's grey
   levels at the scan points the camera sees (Pandey et al., AAAI 2012), coarse to fine over
   blurred copies of the image. Both see the same materials, so the statistical dependence is
-  sharpest where every point samples its own surface: on the simulated demo streets it recovers
-  a 0.1 degree error to ~0.03 degree, about a third of a pixel.
+  sharpest where every point samples its own surface: on the simulated demo streets (seeds
+  11-15) it brings pitch and yaw from a 0.1 degree error to within 0.035 degree (a third of a
+  pixel); roll, which moves pixels least, is its weak axis (0.01 to 0.14 degree left).
 - "edges": depth edges of the scan (the near side of each jump, rendered at the starting
   extrinsic) against an attraction map exp(-d / tau) of the image's Canny edges (the edge
   alignment of Levinson & Thrun, RSS 2013). It needs no reflectance, and is what a scan without
   intensity gets, but its own bias is ~0.1 degree at 480 px.
 The uncertainty is the spread of the optimum over bootstrap resamples of the points. The
-refinement is applied only when it raises the score by `min_gain`.
+refinement is applied only when it raises the score by more than `gain_to_apply` and its spread
+stays within `max_std_deg`.
 """
 
 from __future__ import annotations
