@@ -17,7 +17,7 @@ lead-inspect "$OUT/capture/lidar/tele15.pcap"
 lead-inspect "$OUT/capture/lidar/tele15.lvx" --json > "$OUT/inspect.json"
 echo "LVX summary written to $OUT/inspect.json"
 
-step "3. Calibrate: align each VZ-2000 scan to the accumulated Tele-15 sweeps (point-to-plane ICP)"
+step "3. Calibrate: align each VZ-2000 scan to the accumulated Tele-15 sweeps (point-to-plane ICP), refine T_cam_lidar"
 # exit 1 means a station was rejected: the demo goes on and shows the verdicts
 lead-calibrate "$OUT/capture" || [ $? -eq 1 ]
 echo "QA pictures (the TLS over a camera frame, residual histograms): $OUT/capture/qa/"
