@@ -805,8 +805,20 @@ class LocalExecutor:
 
     def run(self, tasks: Iterable, ds: str, cfg: BuildConfig) -> Iterator[TaskResult]:
         if self.workers == 1:
-            for t in tasks:
-                yield run_task(t, ds, cfg)
+            # one library thread, as in a pool worker: a worker is one core. The BLAS/OpenMP
+            # threads bought the in-process worker 5 % of speed for 26 % more CPU (demo capture:
+            # 3.40 samples/s on 1.26 cores against 3.24 on 0.99), spinning while they wait.
+            import cv2
+            from threadpoolctl import threadpool_limits
+
+            saved_cv = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+            try:
+                with threadpool_limits(limits=1):
+                    for t in tasks:
+                        yield run_task(t, ds, cfg)
+            finally:
+                cv2.setNumThreads(saved_cv)
             return
         ctx = multiprocessing.get_context("spawn")
         # one library thread per worker: OpenMP/BLAS (read from the environment when a spawned
