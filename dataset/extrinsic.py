@@ -151,15 +151,24 @@ class Refinement:
 
 def attraction_map(image: np.ndarray, cfg: RefineConfig) -> np.ndarray:
     """exp(-d / tau) of the distance d (pixels) to the image's nearest Canny edge."""
-    grey = (
-        image if image.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
-    )
-    grey = (grey >> 8).astype(np.uint8) if grey.dtype == np.uint16 else grey.astype(np.uint8)
+    grey = _grey(image).astype(np.uint8)
     if cfg.blur_px > 0:
         grey = cv2.GaussianBlur(grey, (0, 0), cfg.blur_px)
     edges = cv2.Canny(grey, cfg.canny_low, cfg.canny_high)
     dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 5)
     return np.exp(-dist / cfg.attraction_px).astype(np.float32)
+
+
+def _in_image(intrinsics: Intrinsics, points_cam: np.ndarray):
+    """The projection of points (N, 3), camera frame, and which land in the image: their
+    indices (M,) and nearest pixel's column u and row v (M,) int64."""
+    proj = project(intrinsics, points_cam)
+    pix = np.round(proj.uv)
+    ok = np.isfinite(pix).all(axis=1)
+    w, h = intrinsics.size
+    ok[ok] &= (pix[ok, 0] >= 0) & (pix[ok, 0] < w) & (pix[ok, 1] >= 0) & (pix[ok, 1] < h)
+    idx = np.flatnonzero(ok)
+    return proj, idx, pix[idx, 0].astype(np.int64), pix[idx, 1].astype(np.int64)
 
 
 def depth_edges(points_lidar, intrinsics: Intrinsics, T_cam_lidar, cfg: RefineConfig):
@@ -175,13 +184,7 @@ def depth_edges(points_lidar, intrinsics: Intrinsics, T_cam_lidar, cfg: RefineCo
     both = (inv > 0) & (far < empty)
     jump = np.zeros_like(inv)
     jump[both] = 1.0 - far[both] / inv[both]
-    proj = project(intrinsics, cam)
-    pix = np.round(proj.uv)
-    ok = np.isfinite(pix).all(axis=1)
-    w, h = intrinsics.size
-    ok[ok] &= (pix[ok, 0] >= 0) & (pix[ok, 0] < w) & (pix[ok, 1] >= 0) & (pix[ok, 1] < h)
-    idx = np.flatnonzero(ok)
-    u, v = pix[idx, 0].astype(np.int64), pix[idx, 1].astype(np.int64)
+    proj, idx, u, v = _in_image(intrinsics, cam)
     # visible: the point is the one the z-buffer kept (within 1 %)
     visible = np.abs(1.0 / proj.z[idx] - inv[v, u]) <= 0.01 * inv[v, u]
     strong = jump[v, u] >= cfg.depth_jump
@@ -190,6 +193,7 @@ def depth_edges(points_lidar, intrinsics: Intrinsics, T_cam_lidar, cfg: RefineCo
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
+    """(H, W) float32 grey levels in [0, 256) of an RGB or grey, 8- or 16-bit frame."""
     grey = (
         image if image.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
     )
@@ -205,14 +209,8 @@ def seen_points(points_lidar, intrinsics: Intrinsics, T_cam_lidar, max_range_m: 
     refinement tries."""
     cam = transform_points(T_cam_lidar, points_lidar).astype(np.float32)
     zb = zbuffer(intrinsics, cam, z_min=0.5, z_max=max_range_m)
-    proj = project(intrinsics, cam)
-    pix = np.round(proj.uv)
-    ok = np.isfinite(pix).all(axis=1)
-    w, h = intrinsics.size
-    ok[ok] &= (pix[ok, 0] >= 0) & (pix[ok, 0] < w) & (pix[ok, 1] >= 0) & (pix[ok, 1] < h)
-    idx = np.flatnonzero(ok)
-    z = proj.z[idx]
-    nearest = zb[pix[idx, 1].astype(np.int64), pix[idx, 0].astype(np.int64)]
+    proj, idx, u, v = _in_image(intrinsics, cam)
+    z, nearest = proj.z[idx], zb[v, u]
     return idx[(z <= max_range_m) & (np.abs(z - nearest) <= 0.01 * nearest)]
 
 
