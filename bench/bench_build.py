@@ -7,8 +7,9 @@ figures against the simulator's true depth on held-out seeds, with exact and cal
 
 Captures: --capture folders as given, else one simulated capture per seed of --seeds (held-out
 seeds: tests and the demo use 0, 1, 5 and 7), simulated into --cache (reused when there).
-Rate: the first capture is built twice from scratch (1 worker, then 2 workers of the process
-pool); prints samples/s of each and the ratio (target >= 1.7x).
+Rate: all the captures are built into one dataset from scratch, with 1 worker and then 2
+workers of the process pool, --repeat rounds; prints samples/s of each run, the medians and
+their ratio (target >= 1.7x). The machine's other load moves single runs by 15 % or more.
 Ground truth: every station frame of every capture is made by `dataset.build.
 ground_truth_stages` (the build's own steps) and scored against truth/depth (mean relative
 error, share of leaks off by > 5 %, coverage of the pixels with a true depth within 300 m;
@@ -23,7 +24,7 @@ in this order): moving objects in the camera frame; never seen by the scanner (i
 shows something nearer in that direction: its shadows); refused by the renderer (near a depth
 step of the true depth, or elsewhere); dropped by the scanner-shadow check (seen_through); by
 the MEMS-disagreement check; by the camera motion check.
-The build keeps the camera's distortion (undistort: false) so that the maps line up with
+The scoring keeps the camera's distortion (undistort: false) so that the maps line up with
 truth/depth pixel for pixel.
 """
 
@@ -261,35 +262,85 @@ def _score_captures(captures, poses: str, workers: int, cfg: BuildConfig) -> Non
         print(f"    {name:55s} {n * 100 / seen:6.2f} %")
 
 
-def _rate(capture: Path, work: Path, base: BuildConfig) -> None:
-    has_file = (capture / CALIBRATION_FILE).is_file()
-    calibrations = None if has_file else {str(capture): truth_calibration(capture)}
+def _rate(captures: list[Path], work: Path, base: BuildConfig, repeat: int) -> None:
+    calibrations = {
+        str(c): truth_calibration(c) for c in captures if not (c / CALIBRATION_FILE).is_file()
+    }
     print(
-        f"build rate on {capture.name}, calibration: "
-        f"{'calibration.yaml' if has_file else 'truth.yaml (exact poses)'}"
+        f"build rate on {', '.join(c.name for c in captures)} (calibration.yaml, or truth.yaml "
+        f"where there is none: {', '.join(Path(c).name for c in calibrations) or 'none'}), "
+        f"1 and 2 workers alternately, {repeat} round(s):"
     )
-    rates, per_sample = {}, {}
-    for workers in (1, 2):
-        out = work / f"ds_{workers}w"
-        shutil.rmtree(out, ignore_errors=True)
-        cfg = base.model_copy(update={"workers": workers})
-        t_cpu, t_child = time.process_time(), _children_cpu()
-        s = build_dataset(out, captures=[str(capture)], cfg=cfg, calibrations=calibrations)
-        rates[workers] = s.samples_per_s
-        cpu = time.process_time() - t_cpu + _children_cpu() - t_child
-        per_sample[workers] = cpu / max(s.built, 1)
+    rates: dict[int, list[float]] = {1: [], 2: []}
+    cpus: dict[int, list[float]] = {1: [], 2: []}
+    ceiling: list[float] = []
+    for r in range(repeat):
+        ceiling.append(_two_builds_at_once(captures, work, base, calibrations))
         print(
-            f"  {workers} worker(s): {s.built} samples ({s.splits}) in {s.seconds:.1f} s = "
-            f"{s.samples_per_s:.2f} samples/s, {s.failed} failed; CPU {cpu:.1f} s in all "
-            f"(parent and workers) = {per_sample[workers] * 1e3:.0f} ms per sample"
+            f"  round {r + 1}, two independent 1-worker builds at once (same work each): "
+            f"{ceiling[-1]:.2f} samples/s together"
         )
-    print(f"  scaling 2 workers / 1 worker: {rates[2] / rates[1]:.2f}x (target >= 1.7x)")
+        for workers in (1, 2):
+            out = work / f"ds_{workers}w"
+            shutil.rmtree(out, ignore_errors=True)
+            cfg = base.model_copy(update={"workers": workers})
+            t_cpu, t_child = time.process_time(), _children_cpu()
+            s = build_dataset(out, captures=[str(c) for c in captures], cfg=cfg,
+                              calibrations=calibrations or None)  # fmt: skip
+            cpu = time.process_time() - t_cpu + _children_cpu() - t_child
+            rates[workers].append(s.samples_per_s)
+            cpus[workers].append(cpu / max(s.built, 1))
+            print(
+                f"  round {r + 1}, {workers} worker(s): {s.built} samples ({s.splits}) in "
+                f"{s.seconds:.1f} s = {s.samples_per_s:.2f} samples/s, {s.failed} failed; CPU "
+                f"{cpu:.1f} s in all (parent and workers) = {cpu / max(s.built, 1) * 1e3:.0f} ms "
+                "per sample"
+            )
+    r1, r2 = float(np.median(rates[1])), float(np.median(rates[2]))
+    pairs = ", ".join(f"{b / a:.2f}x" for a, b in zip(rates[1], rates[2], strict=True))
+    print(f"  samples/s, median of {repeat}: 1 worker {r1:.2f}, 2 workers {r2:.2f}")
+    print(f"  scaling 2 workers / 1 worker: {r2 / r1:.2f}x (target >= 1.7x); per round {pairs}")
+    # Two processes that share nothing bound what any pool can reach on this machine: when both
+    # cores run, each runs slower (shared caches and memory bandwidth, the host's other load).
+    c = float(np.median(ceiling))
+    print(
+        f"  the machine's ceiling, two independent builds / 1 worker: {c / r1:.2f}x; the pool "
+        f"reaches {r2 / c * 100:.0f} % of it"
+    )
     # On a shared machine the wall-clock ratio says how many free cores there were; the CPU per
     # sample says what the pool itself costs (equal CPU per sample: it scales with free cores).
     print(
-        f"  CPU per sample 2 workers / 1 worker: {per_sample[2] / per_sample[1]:.2f} "
+        f"  CPU per sample 2 workers / 1 worker: "
+        f"{float(np.median(cpus[2])) / float(np.median(cpus[1])):.2f} "
         f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)"
     )
+
+
+def _one_build(out: str, captures: list[str], cfg: BuildConfig, calibrations, queue) -> None:
+    s = build_dataset(out, captures=captures, cfg=cfg, calibrations=calibrations)
+    queue.put(s.samples_per_s)
+
+
+def _two_builds_at_once(captures, work: Path, base: BuildConfig, calibrations) -> float:
+    """Samples/s of two 1-worker builds of the same captures run side by side (spawned, like the
+    pool's workers), added up; each build times itself, as build_dataset does for the pool."""
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    cfg = base.model_copy(update={"workers": 1})
+    outs = [work / f"ds_alone_{k}" for k in range(2)]
+    for o in outs:
+        shutil.rmtree(o, ignore_errors=True)
+    procs = [ctx.Process(target=_one_build, args=(str(o), [str(c) for c in captures], cfg,
+                                                   calibrations or None, queue)) for o in outs]  # fmt: skip
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    if any(p.exitcode != 0 for p in procs):
+        raise SystemExit("a side-by-side build failed")
+    for o in outs:
+        shutil.rmtree(o, ignore_errors=True)
+    return queue.get() + queue.get()
 
 
 def _children_cpu() -> float:
@@ -310,6 +361,7 @@ def main() -> None:
     ap.add_argument("--no-rate", action="store_true", help="skip the 1- and 2-worker builds")
     ap.add_argument("--workers", type=int, default=2, help="processes scoring the frames")
     ap.add_argument("--keep", help="keep the rate datasets under this folder")
+    ap.add_argument("--repeat", type=int, default=3, help="rounds of the 1- and 2-worker builds")
     ap.add_argument("--config", help="a BuildConfig YAML (lead-build-dataset --config)")
     args = ap.parse_args()
     cfg = BuildConfig()
@@ -317,14 +369,14 @@ def main() -> None:
         import yaml
 
         cfg = BuildConfig.model_validate(yaml.safe_load(Path(args.config).read_text()) or {})
-    cfg = cfg.model_copy(update={"undistort": False})
     captures = _captures(args)
     if not args.no_rate:
         work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_build_"))
         work.mkdir(parents=True, exist_ok=True)
-        _rate(captures[0], work, cfg)
+        _rate(captures, work, cfg, max(args.repeat, 1))  # the build as configured
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
+    cfg = cfg.model_copy(update={"undistort": False})
     for poses in filter(None, args.poses.split(",")):
         if poses not in ("exact", "calibrated", "registered"):
             raise SystemExit(f"--poses: expected exact, calibrated, registered, got {poses!r}")

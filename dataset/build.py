@@ -8,6 +8,11 @@ those already in the manifest with all their files -> run one task per sample on
 (a process pool, or Ray) -> append each finished sample's manifest line -> sort the manifest,
 write the split files and the dataset card.
 
+A station's frames share its costly part (`StationView`: the TLS render, the scanner-shadow
+check, the motion masks of its frames): the first frame of a station runs alone and leaves the
+view in DS/.cache, the station's other frames wait for it (`StationGate`) and read it, and the
+drive frames flow past them meanwhile. The cache goes when the build ends.
+
 Safety and resumability: a task writes its files under temporary names and renames them; only
 the parent process appends manifest lines, after the task returned with every file in place.
 A build killed at any point (Ctrl-C, SIGKILL) leaves no line for a partial sample, and a rerun
@@ -22,13 +27,18 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import functools
+import hashlib
+import io
 import math
 import multiprocessing
 import os
+import shutil
 import time
+import zipfile
 import zlib
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Protocol
 
@@ -251,21 +261,33 @@ class KittiTask:
 
 @dataclass(frozen=True)
 class TaskResult:
+    """stats: {depth map path relative to DS: `dataset.card.DepthStats`} of the maps written,
+    for the dataset card (which need not read them back)."""
+
     sample_id: str
     record: store.SampleRecord | None
     error: str | None
     seconds: float
+    stats: dict = field(default_factory=dict)
 
 
 def run_task(task: LeadTask | KittiTask, ds: str, cfg: BuildConfig) -> TaskResult:
     """Build one sample (any executor calls this). Bad input becomes `error`, never a raise."""
     t0 = time.perf_counter()
+    stats: dict = {}
     try:
-        record = _BUILDERS[type(task)](task, Path(ds), cfg)
-        return TaskResult(task.sample_id, record, None, time.perf_counter() - t0)
+        record = _BUILDERS[type(task)](task, Path(ds), cfg, stats)
+        return TaskResult(task.sample_id, record, None, time.perf_counter() - t0, stats)
     except (LeadError, OSError, ValueError) as err:
         msg = f"{type(err).__name__}: {err}"
         return TaskResult(task.sample_id, None, msg, time.perf_counter() - t0)
+
+
+def _write_depth(ds: Path, rel: str, depth: np.ndarray, fsync: bool, stats: dict) -> None:
+    from dataset.card import DepthStats
+
+    store.write_depth(ds / rel, depth, fsync=fsync)
+    stats[rel] = DepthStats.of(depth)
 
 
 def _store_frame(ref: FrameRef | None, ds: Path, task: LeadTask, fsync: bool) -> str | None:
@@ -292,7 +314,7 @@ def _neighbour(store_it: Callable[[], str | None]) -> str | None:
         return None
 
 
-def _build_lead(task: LeadTask, ds: Path, cfg: BuildConfig) -> store.SampleRecord:
+def _build_lead(task: LeadTask, ds: Path, cfg: BuildConfig, stats: dict) -> store.SampleRecord:
     p = cfg.partial
     if len(task.points_lidar) == 0:
         raise BuildError(
@@ -317,11 +339,11 @@ def _build_lead(task: LeadTask, ds: Path, cfg: BuildConfig) -> store.SampleRecor
     partial_rel = f"partial/{task.sample_id}.tif"
     gt_rel = None
     if task.station is not None:
-        gt, flags = _station_ground_truth(task, partial, cfg.ground_truth)
+        gt, flags = _station_ground_truth(task, partial, cfg.ground_truth, cache=ds / STATION_CACHE)
         quality.update(flags)
         gt_rel = f"gt/{task.sample_id}.tif"
-        store.write_depth(ds / gt_rel, gt, fsync=cfg.fsync)
-    store.write_depth(ds / partial_rel, partial, fsync=cfg.fsync)
+        _write_depth(ds, gt_rel, gt, cfg.fsync, stats)
+    _write_depth(ds, partial_rel, partial, cfg.fsync, stats)
     return store.SampleRecord(
         id=task.sample_id,
         split=task.split,
@@ -390,10 +412,8 @@ def _scan_times(path: str, n_points: int) -> np.ndarray | None:
     return adjusted_gps_to_unix_ns(np.asarray(las.gps_time))
 
 
-@functools.lru_cache(maxsize=2)
-def _load_scan(path: str, mtime_ns: int, step_deg: float | None) -> _Scan:
-    """A TLS scan with its point spacing, range image and point times, cached per worker
-    (one station's frames reuse it)."""
+def _load_scan(path: str, step_deg: float | None) -> _Scan:
+    """A TLS scan with its point spacing, range image and point times."""
     from dataset.tls import read_tls
 
     pts = read_tls(path).points
@@ -402,31 +422,87 @@ def _load_scan(path: str, mtime_ns: int, step_deg: float | None) -> _Scan:
     return _Scan(pts, rd.tls_point_spacing(pts, step), rd.ScanView.of(pts, step), step, times)
 
 
-@functools.lru_cache(maxsize=2)
-def _scan_in_camera(path: str, mtime_ns: int, step_deg: float | None, T_bytes: bytes) -> np.ndarray:
-    """The scan's points (N, 3) float32 in the camera frame; the frames of a station share it."""
-    scan = _load_scan(path, mtime_ns, step_deg)
-    T = np.frombuffer(T_bytes, dtype=np.float64).reshape(4, 4)
-    p, R = scan.points, T[:3, :3]
+def _in_camera(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """points (N, 3) float64 mapped by T (4, 4), as (N, 3) float32."""
+    R = T[:3, :3]
     # Column by column rather than a (N, 3) @ (3, 3) product: BLAS threads only add overhead
     # to such a thin product (and fight over the cores the worker pool already uses).
-    out = np.empty(p.shape, dtype=np.float32)
+    out = np.empty(points.shape, dtype=np.float32)
     for k in range(3):
-        out[:, k] = p[:, 0] * R[k, 0] + p[:, 1] * R[k, 1] + p[:, 2] * R[k, 2] + T[k, 3]
+        out[:, k] = (points[:, 0] * R[k, 0] + points[:, 1] * R[k, 1] + points[:, 2] * R[k, 2]
+                     + T[k, 3])  # fmt: skip
     return out
 
 
-def _station_ground_truth(
-    task: LeadTask, partial: np.ndarray, g: GroundTruthConfig, stages: dict | None = None
-):
-    """Ground truth of a station frame: TLS render -> the scanner's shadows -> moving objects
-    (the live MEMS depth, then the station's camera frames). Returns (depth, quality flags);
-    `stages`, when given, receives the depth (H, W) after each step under the step's name."""
+# --- what a station's still camera sees ------------------------------------------------------
+
+# Bump when the station view's contents or their computation change: a resumed build must not
+# reuse views cached by another version.
+_VIEW_VERSION = 1
+STATION_CACHE = Path(".cache") / "stations"  # under DS; removed when a build finishes
+
+
+@dataclass(frozen=True)
+class StationView:
+    """What the still camera of a station sees, the same for every frame of the station: the
+    TLS render and its scanner-shadow check, the scan points behind the render with their
+    capture times, and what moved in the station's frames. The costly part of a station
+    sample, so it is computed once per station and shared by the workers (`DS/.cache`).
+
+    rendered: (H, W) float32 metres, 0 = none (the TLS render); seen: (H, W) bool, what the
+    scanner vouches for (all True when the check is off); pixel, z, times_ns: (M,) flat pixel,
+    depth (metres, camera frame) and capture time (Unix ns) of the scan points in view, when
+    the scan has point times and the motion check is on (else empty); motion_paths (K frames
+    read), motion_times_ns (K,) LiDAR clock, moved (K, H, W) bool (`rd.motion_masks`).
+    """
+
+    rendered: np.ndarray
+    seen: np.ndarray
+    n_points: int
+    has_times: bool
+    pixel: np.ndarray
+    z: np.ndarray
+    times_ns: np.ndarray
+    motion_paths: tuple[str, ...]
+    motion_times_ns: np.ndarray
+    moved: np.ndarray
+
+    def to_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        np.savez(buf, rendered=self.rendered, seen=self.seen, n_points=self.n_points,
+                 has_times=self.has_times, pixel=self.pixel, z=self.z, times_ns=self.times_ns,
+                 motion_paths=np.asarray(self.motion_paths, dtype=str),
+                 motion_times_ns=self.motion_times_ns, moved=self.moved)  # fmt: skip
+        return buf.getvalue()
+
+    @classmethod
+    def from_file(cls, path: Path) -> StationView:
+        with np.load(path, allow_pickle=False) as z:
+            return cls(
+                z["rendered"], z["seen"], int(z["n_points"]), bool(z["has_times"]), z["pixel"],
+                z["z"], z["times_ns"], tuple(str(p) for p in z["motion_paths"]),
+                z["motion_times_ns"], z["moved"],
+            )  # fmt: skip
+
+
+def _view_key(task: LeadTask, g: GroundTruthConfig) -> str:
+    """The file name of a station's view: a digest of everything the view depends on."""
     st = task.station
-    mtime = os.stat(st.scan).st_mtime_ns
-    scan = _load_scan(st.scan, mtime, g.tls_angular_step_deg)
+    stat = os.stat(st.scan)
     T_cam_tls = np.ascontiguousarray(task.T_cam_lidar @ st.T_lidar_tls, dtype=np.float64)
-    pts = _scan_in_camera(st.scan, mtime, g.tls_angular_step_deg, T_cam_tls.tobytes())
+    h = hashlib.sha1()
+    for part in (_VIEW_VERSION, st.scan, stat.st_mtime_ns, stat.st_size, T_cam_tls.tobytes(),
+                 task.intrinsics, task.raw_intrinsics, g.model_dump_json(), st.frames,
+                 st.frame_times_ns, st.bayer):  # fmt: skip
+        h.update(repr(part).encode() if not isinstance(part, bytes) else part)
+    return f"{task.capture}-{st.name}-{h.hexdigest()[:16]}"
+
+
+def _compute_view(task: LeadTask, g: GroundTruthConfig) -> StationView:
+    st = task.station
+    scan = _load_scan(st.scan, g.tls_angular_step_deg)
+    T_cam_tls = np.ascontiguousarray(task.T_cam_lidar @ st.T_lidar_tls, dtype=np.float64)
+    pts = _in_camera(scan.points, T_cam_tls)
     res = rd.render_ground_truth(
         task.intrinsics, pts, scan.spacing, splat_scale=g.splat_scale,
         max_splat_px=g.max_splat_px, occlusion_threshold=g.occlusion_threshold,
@@ -436,18 +512,69 @@ def _station_ground_truth(
         fit_max_offset=g.fit_max_offset, fit_min_fill=g.fit_min_fill, z_min=g.z_min_m,
         z_max=g.z_max_m,
     )  # fmt: skip
-    record = stages.__setitem__ if stages is not None else lambda *_: None
-    gt = res.depth
-    record("rendered", gt)
-    rendered = int((gt > 0).sum())
-    unseen = 0
+    seen = np.ones(res.depth.shape, dtype=bool)
     if g.seen_through:
         from rig.geometry import invert
 
-        ok = rd.seen_through(task.intrinsics, gt, scan.view, invert(T_cam_tls),
-                             step_factor=g.seen_through_step)  # fmt: skip
-        unseen = int(((gt > 0) & ~ok).sum())
-        gt = np.where(ok, gt, np.float32(0.0))
+        seen = rd.seen_through(task.intrinsics, res.depth, scan.view, invert(T_cam_tls),
+                               step_factor=g.seen_through_step)  # fmt: skip
+    pixel, z, times = np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, np.int64)
+    paths: tuple[str, ...] = ()
+    frame_times = np.zeros(0, np.int64)
+    moved = np.zeros((0, *res.depth.shape), dtype=bool)
+    if g.motion_mask:
+        paths, frame_times, moved = _station_motion(task, g)
+        if scan.times_ns is not None:
+            pp = rd.project_to_pixels(task.intrinsics, pts, z_min=g.z_min_m, z_max=g.z_max_m)
+            pixel, z, times = pp.pixel, pp.z, scan.times_ns[pp.source]
+    return StationView(res.depth, seen, res.n_points, scan.times_ns is not None, pixel, z, times,
+                       paths, frame_times, moved)  # fmt: skip
+
+
+@functools.lru_cache(maxsize=2)
+def _cached_view(path: str, key: str) -> StationView:
+    return StationView.from_file(Path(path))
+
+
+_MEMORY_VIEWS: dict[str, StationView] = {}  # without a cache folder (ground_truth_stages)
+
+
+def station_view(task: LeadTask, g: GroundTruthConfig, cache: Path | None = None) -> StationView:
+    """The view of the task's station: read from `cache` (a folder) when an earlier task put
+    it there, else computed (and put there). Without `cache`, the last two stay in memory."""
+    key = _view_key(task, g)
+    if cache is None:
+        if key not in _MEMORY_VIEWS:
+            while len(_MEMORY_VIEWS) >= 2:
+                _MEMORY_VIEWS.pop(next(iter(_MEMORY_VIEWS)))
+            _MEMORY_VIEWS[key] = _compute_view(task, g)
+        return _MEMORY_VIEWS[key]
+    path = cache / f"{key}.npz"
+    if path.is_file():
+        try:
+            return _cached_view(str(path), key)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            pass  # torn by a crash of the file system: made again
+    view = _compute_view(task, g)
+    store.atomic_write(path, view.to_bytes(), fsync=False)  # a lost cache is only made again
+    return view
+
+
+def _station_ground_truth(
+    task: LeadTask, partial: np.ndarray, g: GroundTruthConfig, stages: dict | None = None,
+    cache: Path | None = None,
+):  # fmt: skip
+    """Ground truth of a station frame: TLS render -> the scanner's shadows -> moving objects
+    (the live MEMS depth, then the station's camera frames). Returns (depth, quality flags);
+    `stages`, when given, receives the depth (H, W) after each step under the step's name."""
+    st = task.station
+    view = station_view(task, g, cache)
+    record = stages.__setitem__ if stages is not None else lambda *_: None
+    gt = view.rendered
+    record("rendered", gt)
+    rendered = int((gt > 0).sum())
+    unseen = int(((gt > 0) & ~view.seen).sum())
+    gt = np.where(view.seen, gt, np.float32(0.0))
     record("seen_through", gt)
     moving = rd.dynamic_mask(
         partial, gt, rel_tolerance=g.dynamic_rel_tolerance,
@@ -458,15 +585,15 @@ def _station_ground_truth(
     record("dynamic", gt)
     moved = 0
     if g.motion_mask and task.frame.path in st.frames:
-        mask = _motion(task, scan, pts, gt, g)
+        mask = _motion(task, view, gt, g)
         moved = int((mask & (gt > 0)).sum())
         gt = rd.invalidate(gt, mask)
     record("motion", gt)
     flags = {
         "station": st.name,
         "station_verdict": st.verdict,
-        "tls_points_in_view": res.n_points,
-        "tls_point_times": scan.times_ns is not None,
+        "tls_points_in_view": view.n_points,
+        "tls_point_times": view.has_times,
         "gt_rendered_pixels": rendered,
         "gt_unseen_pixels": unseen,
         "gt_dynamic_pixels": dynamic,
@@ -494,27 +621,23 @@ def ground_truth_stages(task: LeadTask, cfg: BuildConfig) -> dict[str, np.ndarra
     return stages
 
 
-def _motion(task: LeadTask, scan: _Scan, pts_cam: np.ndarray, gt: np.ndarray, g) -> np.ndarray:
+def _motion(task: LeadTask, view: StationView, gt: np.ndarray, g) -> np.ndarray:
     """Pixels (H, W) of a station frame that motion makes doubtful: what moves in this frame
     (the scan shows the street behind it), and the scan points taken while the camera saw
     something move at their pixel (the scan may hold the moving object itself). Without point
     times every pixel where anything moved during the station's frames is doubtful."""
-    st = task.station
-    paths, times, moved = _station_motion(st.frames, st.frame_times_ns, st.bayer, task.raw_intrinsics,
-                                   task.intrinsics, g.motion_abs_threshold, g.motion_rel_threshold)  # fmt: skip
+    paths, moved = view.motion_paths, view.moved
     h, w = gt.shape
     now = (
         moved[paths.index(task.frame.path)] if task.frame.path in paths else np.zeros((h, w), bool)
     )
-    if scan.times_ns is None:
+    if not view.has_times:
         held = moved.any(axis=0)
     else:
-        pp = rd.project_to_pixels(task.intrinsics, pts_cam, z_min=g.z_min_m, z_max=g.z_max_m)
-        depth = gt.reshape(-1)[pp.pixel]
+        depth = gt.reshape(-1)[view.pixel]
         # The points that make the ground truth: on its surface, not the ones it hides.
-        on = (depth > 0) & (pp.z <= depth * np.float32(1.0 + g.occlusion_threshold))
-        clock = scan.times_ns[pp.source[on]]
-        held = rd.scanned_movers(pp.pixel[on], clock, times, moved)
+        on = (depth > 0) & (view.z <= depth * np.float32(1.0 + g.occlusion_threshold))
+        held = rd.scanned_movers(view.pixel[on], view.times_ns[on], view.motion_times_ns, moved)
     out = now | held
     if g.motion_dilate_px > 0 and out.any():
         from scipy import ndimage
@@ -523,20 +646,19 @@ def _motion(task: LeadTask, scan: _Scan, pts_cam: np.ndarray, gt: np.ndarray, g)
     return out
 
 
-@functools.lru_cache(maxsize=2)
 def _station_motion(
-    frames: tuple[str, ...], frame_times_ns: tuple[int, ...], bayer: str | None,
-    raw: Intrinsics, intr: Intrinsics, abs_threshold: float, rel_threshold: float,
-) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:  # fmt: skip
+    task: LeadTask, g: GroundTruthConfig
+) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
     """(paths of the frames read, their times (K,) int64 on the LiDAR clock, and their
-    `dataset.render.motion_masks` (K, H, W)) of a station's frames in the stored camera,
-    cached per worker: a station's frames share it. A frame that cannot be read is left out."""
+    `dataset.render.motion_masks` (K, H, W)) of a station's frames in the stored camera. A
+    frame that cannot be read is left out."""
     from rig.camera import read_image, undistort_image
 
+    st, raw, intr = task.station, task.raw_intrinsics, task.intrinsics
     images, times, used = [], [], []
-    for path, t in zip(frames, frame_times_ns, strict=True):
+    for path, t in zip(st.frames, st.frame_times_ns, strict=True):
         try:
-            img = read_image(Path(path), bayer)
+            img = read_image(Path(path), st.bayer)
         except (LeadError, OSError):
             continue
         if raw != intr:
@@ -546,8 +668,8 @@ def _station_motion(
         used.append(path)
     if not images:
         return (), np.zeros(0, np.int64), np.zeros((0, intr.height, intr.width), dtype=bool)
-    moved = rd.motion_masks(np.stack(images), abs_threshold=abs_threshold,
-                            rel_threshold=rel_threshold)  # fmt: skip
+    moved = rd.motion_masks(np.stack(images), abs_threshold=g.motion_abs_threshold,
+                            rel_threshold=g.motion_rel_threshold)  # fmt: skip
     return tuple(used), np.asarray(times, dtype=np.int64), moved
 
 
@@ -566,7 +688,7 @@ def _copy_image(src: Path | None, ds: Path, rel: str | None, fsync: bool) -> str
     return rel
 
 
-def _build_kitti(task: KittiTask, ds: Path, cfg: BuildConfig) -> store.SampleRecord:
+def _build_kitti(task: KittiTask, ds: Path, cfg: BuildConfig, stats: dict) -> store.SampleRecord:
     k = cfg.kitti
     f = task.frame
     calib = _kitti_calibration(str(f.date_dir))
@@ -599,8 +721,8 @@ def _build_kitti(task: KittiTask, ds: Path, cfg: BuildConfig) -> store.SampleRec
     prev = _neighbour(lambda: _copy_image(f.prev_image, ds, task.prev, cfg.fsync))
     nxt = _neighbour(lambda: _copy_image(f.next_image, ds, task.next, cfg.fsync))
     partial_rel, gt_rel = f"partial/{task.sample_id}.tif", f"gt/{task.sample_id}.tif"
-    store.write_depth(ds / gt_rel, gt, fsync=cfg.fsync)
-    store.write_depth(ds / partial_rel, partial, fsync=cfg.fsync)
+    _write_depth(ds, gt_rel, gt, cfg.fsync, stats)
+    _write_depth(ds, partial_rel, partial, cfg.fsync, stats)
     intr = Intrinsics(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     return store.SampleRecord(
         id=task.sample_id,
@@ -780,8 +902,18 @@ def plan_capture(
 # --- executors ---------------------------------------------------------------------------------
 
 
+class _Wait:
+    def __repr__(self) -> str:
+        return "WAIT"
+
+
+# Yielded by a task stream: nothing more can start until a pending task finishes.
+WAIT = _Wait()
+
+
 class Executor(Protocol):
-    """Runs `run_task` over tasks and yields results as they finish (any order)."""
+    """Runs `run_task` over tasks and yields results as they finish (any order). The stream
+    may yield `WAIT` while tasks are pending: take no more until one of them finishes."""
 
     def run(self, tasks: Iterable, ds: str, cfg: BuildConfig) -> Iterator[TaskResult]: ...
 
@@ -816,6 +948,8 @@ class LocalExecutor:
             try:
                 with threadpool_limits(limits=1):
                     for t in tasks:
+                        if t is WAIT:  # each task finished before the next was taken
+                            raise BuildError("the task stream waits, with no task pending")
                         yield run_task(t, ds, cfg)
             finally:
                 cv2.setNumThreads(saved_cv)
@@ -839,9 +973,13 @@ class LocalExecutor:
                     t = next(it, None)
                     if t is None:
                         exhausted = True
+                    elif t is WAIT:
+                        break
                     else:
                         pending.add(pool.submit(run_task, t, ds, cfg))
                 if not pending:
+                    if not exhausted:
+                        raise BuildError("the task stream waits, with no task pending")
                     break
                 done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
                 for fut in done:
@@ -891,9 +1029,13 @@ class RayExecutor:
                     t = next(it, None)
                     if t is None:
                         exhausted = True
+                    elif t is WAIT:
+                        break
                     else:
                         pending.append(remote.remote(t, ds, cfg_ref))
                 if not pending:
+                    if not exhausted:
+                        raise BuildError("the task stream waits, with no task pending")
                     break
                 done, pending = ray.wait(pending, num_returns=1)
                 for ref in done:
@@ -907,6 +1049,57 @@ EXECUTORS: dict[str, type] = {"local": LocalExecutor, "ray": RayExecutor}
 
 
 # --- the build ---------------------------------------------------------------------------------
+
+
+class StationGate:
+    """Runs the first frame of each station alone: it computes the station's view (the costly,
+    shared part of its samples, `StationView`) and caches it, and the station's other frames,
+    held back until it finishes, read it instead of each worker computing it anew. The other
+    tasks flow past the held ones, and the stream is read `lookahead` tasks ahead so that a
+    station's first frame starts early, while there is other work for the other workers.
+    Call `finished(sample_id)` for each result."""
+
+    def __init__(self, tasks: Iterable, lookahead: int = 64) -> None:
+        self._tasks, self._lookahead = tasks, max(int(lookahead), 1)
+        self._leaders: dict[str, str] = {}  # sample id of a station's first task -> station
+        self._held: dict[str, list] = {}  # station -> its tasks waiting for the first one
+        self._open: set[str] = set()  # stations whose view is there (or failed to be made)
+        self._ready: deque = deque()
+
+    def finished(self, sample_id: str) -> None:
+        key = self._leaders.pop(sample_id, None)
+        if key is not None:
+            self._open.add(key)
+            self._ready.extend(self._held.pop(key))
+
+    def __iter__(self) -> Iterator:
+        it = iter(self._tasks)
+        ahead: deque = deque()  # tasks read ahead, free to run
+        exhausted = False
+        while True:
+            while not exhausted and len(ahead) < self._lookahead:
+                t = next(it, None)
+                if t is None:
+                    exhausted = True
+                    break
+                st = getattr(t, "station", None)
+                key = None if st is None else f"{t.capture}/{st.name}"
+                if key is None or key in self._open:
+                    ahead.append(t)
+                elif key in self._held:
+                    self._held[key].append(t)
+                else:
+                    self._leaders[t.sample_id] = key
+                    self._held[key] = []
+                    yield t
+            if self._ready:
+                yield self._ready.popleft()
+            elif ahead:
+                yield ahead.popleft()
+            elif self._held:
+                yield WAIT
+            else:
+                return
 
 
 @dataclass(frozen=True)
@@ -928,6 +1121,8 @@ class BuildSummary:
     def samples_per_s(self) -> float:
         return self.built / self.seconds if self.seconds > 0 else 0.0
 
+
+_CARD_STATS_MAX = 100_000  # depth maps whose card figures the build keeps (others are read)
 
 Progress = Callable[[str, int, int, TaskResult | None], None]  # (stage, done, total, result)
 
@@ -981,8 +1176,11 @@ def build_dataset(
 
         executor = EXECUTORS[cfg.executor](cfg.workers, cfg.in_flight_per_worker, cfg.ray_address)
         built, failures, task_s = 0, [], 0.0
+        stats: dict = {}  # for the card; a few hundred bytes a map, so only so many
         report("build", 0, len(to_run), None)
-        for res in executor.run(todo(), str(out), cfg):
+        gate = StationGate(todo())
+        for res in executor.run(gate, str(out), cfg):
+            gate.finished(res.sample_id)
             task_s += res.seconds
             if res.record is not None and not store.complete_records(out, [res.record]):
                 res = TaskResult(res.sample_id, None, "files missing after the task", res.seconds)
@@ -991,16 +1189,20 @@ def build_dataset(
             else:
                 manifest.append(res.record)
                 built += 1
+                if len(stats) < _CARD_STATS_MAX:
+                    stats.update(res.stats)
             report("build", built + len(failures), len(to_run), res)
         report("finish", 0, 1, None)
         records = sorted(store.complete_records(out, store.read_manifest(out)), key=lambda r: r.id)
         manifest.rewrite(records)
         counts = store.write_splits(out, records)
+    shutil.rmtree(out / STATION_CACHE.parts[0], ignore_errors=True)  # kept only for a resume
     from dataset import card
 
     card.write_card(
-        out, records, pictures=cfg.card.pictures, histogram_samples=cfg.card.histogram_samples
-    )
+        out, records, pictures=cfg.card.pictures, histogram_samples=cfg.card.histogram_samples,
+        stats=stats,
+    )  # fmt: skip
     report("finish", 1, 1, None)
     return BuildSummary(
         out=out, planned=total, built=built, skipped=skipped, failed=len(failures),

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -108,9 +109,30 @@ def _spread(items: Sequence, n: int) -> list:
     return [items[int(i)] for i in np.linspace(0, len(items) - 1, n).round()]
 
 
-def card_figures(ds: Path, records: Sequence[store.SampleRecord], histogram_samples: int):
+@dataclass(frozen=True)
+class DepthStats:
+    """What the card shows of one depth map: its histogram on HIST_EDGES (40,) int64 and its
+    coverage (share of pixels with a depth)."""
+
+    hist: np.ndarray
+    coverage: float
+
+    @classmethod
+    def of(cls, depth: np.ndarray) -> DepthStats:
+        valid = depth > 0
+        return cls(np.histogram(depth[valid], bins=HIST_EDGES)[0], float(valid.mean()))
+
+
+def card_figures(
+    ds: Path,
+    records: Sequence[store.SampleRecord],
+    histogram_samples: int,
+    stats: Mapping[str, DepthStats] | None = None,
+):
     """Per split: (histograms {partial, gt}, coverage lists {partial, gt}) from a spread of its
-    samples."""
+    samples. stats: {depth map path relative to DS: its DepthStats} of maps the build still
+    had in memory (the same figures, without reading the files back)."""
+    stats = stats or {}
     out = {}
     for split in store.SPLITS:
         recs = [r for r in records if r.split == split]
@@ -120,9 +142,9 @@ def card_figures(ds: Path, records: Sequence[store.SampleRecord], histogram_samp
             for kind, rel in (("partial", r.partial_depth), ("gt", r.gt)):
                 if rel is None:
                     continue
-                d = store.read_depth(ds / rel)
-                hist[kind] += np.histogram(d[d > 0], bins=HIST_EDGES)[0]
-                cover[kind].append(float((d > 0).mean()))
+                st = stats.get(rel) or DepthStats.of(store.read_depth(ds / rel))
+                hist[kind] += st.hist
+                cover[kind].append(st.coverage)
         out[split] = (hist, cover)
     return out
 
@@ -133,10 +155,12 @@ def write_card(
     *,
     pictures: int = 4,
     histogram_samples: int = 200,
+    stats: Mapping[str, DepthStats] | None = None,
 ) -> Path:
-    """Write DS/card.md and its pictures for `records` (the dataset's samples)."""
+    """Write DS/card.md and its pictures for `records` (the dataset's samples); `stats` as in
+    `card_figures`."""
     ds = Path(ds)
-    figs = card_figures(ds, records, histogram_samples)
+    figs = card_figures(ds, records, histogram_samples, stats)
     lines = ["# Dataset card", "", f"{len(records)} samples.", ""]
     lines += [
         "| split | samples | with ground truth | sources | resampling |",

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -311,3 +312,109 @@ def test_scan_times_of_a_las_file_are_read_back_on_the_unix_clock(tmp_path):
     assert got is not None and np.max(np.abs(got - t_ns)) < 1000
     assert _scan_times(str(tmp_path / "s.las"), 499) is None  # not the points read
     assert _scan_times(str(tmp_path / "s.ply"), 500) is None  # no standard time column
+
+
+# --- station views: computed once per station, shared by the workers ----------------------------
+
+
+def test_station_frames_built_by_two_workers_match_one_and_leave_no_cache(tiny_capture, tmp_path):
+    calib, _ = _truth_calibration(tiny_capture)
+    cfg = _cfg(kitti=KittiConfig())
+    calibs = {str(tiny_capture): calib}
+    one, two = tmp_path / "one", tmp_path / "two"
+    build_dataset(one, captures=[str(tiny_capture)], cfg=cfg, calibrations=calibs)
+    s = build_dataset(two, captures=[str(tiny_capture)], cfg=cfg.model_copy(update={"workers": 2}),
+                      calibrations=calibs)  # fmt: skip
+    assert s.failed == 0 and s.splits["test"] > 0
+    assert _tree_hashes(one) == _tree_hashes(two)
+    assert not (two / ".cache").exists()  # the station views live only while the build runs
+
+
+def test_a_torn_station_view_in_the_cache_is_computed_again(tiny_capture, tmp_path):
+    from dataset.build import STATION_CACHE, _view_key, plan_capture
+
+    calib, _ = _truth_calibration(tiny_capture)
+    cfg = _cfg(kitti=KittiConfig())
+    calibs = {str(tiny_capture): calib}
+    clean = tmp_path / "clean"
+    build_dataset(clean, captures=[str(tiny_capture)], cfg=cfg, calibrations=calibs)
+    torn = tmp_path / "torn"
+    stations = {}
+    for t in plan_capture(tiny_capture, cfg, calib).tasks():
+        if t.station is not None:
+            stations.setdefault(t.station.name, _view_key(t, cfg.ground_truth))
+    assert stations
+    for key in stations.values():  # what a crash of the file system could leave
+        path = torn / STATION_CACHE / f"{key}.npz"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"PK\x03\x04 not a whole npz file")
+    s = build_dataset(torn, captures=[str(tiny_capture)], cfg=cfg, calibrations=calibs)
+    assert s.failed == 0
+    assert _tree_hashes(torn) == _tree_hashes(clean)
+
+
+def test_station_view_roundtrips_through_its_file(tmp_path):
+    from dataset.build import StationView
+
+    rng = np.random.default_rng(0)
+    view = StationView(
+        rendered=rng.random((4, 6), dtype=np.float32), seen=rng.random((4, 6)) > 0.5,
+        n_points=17, has_times=True, pixel=np.array([0, 5, 23], np.int32),
+        z=np.array([1.5, 2.0, 3.0], np.float32), times_ns=np.array([1, 2, 3], np.int64),
+        motion_paths=("a/frame_1.png", "b/frame_2.png"), motion_times_ns=np.array([10, 20]),
+        moved=rng.random((2, 4, 6)) > 0.5,
+    )  # fmt: skip
+    path = tmp_path / "v.npz"
+    path.write_bytes(view.to_bytes())
+    back = StationView.from_file(path)
+    assert (back.n_points, back.has_times, back.motion_paths) == (17, True, view.motion_paths)
+    for name in ("rendered", "seen", "pixel", "z", "times_ns", "motion_times_ns", "moved"):
+        a, b = getattr(view, name), getattr(back, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b), name
+
+
+@dataclass(frozen=True)
+class _Station:
+    name: str
+
+
+@dataclass(frozen=True)
+class _Task:
+    sample_id: str
+    capture: str = "cap"
+    station: _Station | None = None
+
+
+def test_station_gate_runs_each_stations_first_frame_alone_and_lets_others_pass():
+    from dataset.build import WAIT, StationGate
+
+    a, b = _Station("A"), _Station("B")
+    tasks = [_Task("t0"), _Task("a0", station=a), _Task("a1", station=a), _Task("a2", station=a),
+             _Task("t1"), _Task("b0", station=b), _Task("b1", station=b)]  # fmt: skip
+    gate = StationGate(tasks, lookahead=1)
+    it = iter(gate)
+    got = [next(it).sample_id for _ in range(3)]
+    # a0 leads station A; a1 and a2 wait for it, and the drive frames t0 and t1 pass them.
+    assert got == ["t0", "a0", "t1"]
+    assert next(it).sample_id == "b0"  # B's first frame, found by reading ahead
+    assert next(it) is WAIT  # everything else waits on a0 and b0
+    gate.finished("t0")  # not a leader: releases nothing
+    assert next(it) is WAIT
+    gate.finished("a0")
+    assert [next(it).sample_id for _ in range(2)] == ["a1", "a2"]
+    assert next(it) is WAIT
+    gate.finished("b0")
+    assert [t.sample_id for t in it] == ["b1"]  # then the stream ends
+
+
+def test_station_gate_reads_ahead_to_start_a_late_station_early():
+    from dataset.build import StationGate
+
+    late = _Station("late")
+    tasks = [_Task(f"t{i}") for i in range(10)] + [_Task("s0", station=late)]
+    order = []
+    gate = StationGate(tasks, lookahead=16)
+    for t in gate:
+        order.append(t.sample_id)
+        gate.finished(t.sample_id)
+    assert order[0] == "s0" and sorted(order[1:]) == [f"t{i}" for i in range(10)]
