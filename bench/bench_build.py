@@ -269,32 +269,26 @@ def _rate(captures: list[Path], work: Path, base: BuildConfig, repeat: int) -> N
     print(
         f"build rate on {', '.join(c.name for c in captures)} (calibration.yaml, or truth.yaml "
         f"where there is none: {', '.join(Path(c).name for c in calibrations) or 'none'}), "
-        f"1 and 2 workers alternately, {repeat} round(s):"
+        f"each build in a fresh process as `lead-build-dataset` runs, {repeat} round(s):"
     )
     rates: dict[int, list[float]] = {1: [], 2: []}
     cpus: dict[int, list[float]] = {1: [], 2: []}
     ceiling: list[float] = []
     for r in range(repeat):
-        ceiling.append(_two_builds_at_once(captures, work, base, calibrations))
+        side = _fresh_builds(2, 1, captures, work, base, calibrations)
+        ceiling.append(sum(rate for rate, _, _ in side))
         print(
             f"  round {r + 1}, two independent 1-worker builds at once (same work each): "
             f"{ceiling[-1]:.2f} samples/s together"
         )
         for workers in (1, 2):
-            out = work / f"ds_{workers}w"
-            shutil.rmtree(out, ignore_errors=True)
-            cfg = base.model_copy(update={"workers": workers})
-            t_cpu, t_child = time.process_time(), _children_cpu()
-            s = build_dataset(out, captures=[str(c) for c in captures], cfg=cfg,
-                              calibrations=calibrations or None)  # fmt: skip
-            cpu = time.process_time() - t_cpu + _children_cpu() - t_child
-            rates[workers].append(s.samples_per_s)
-            cpus[workers].append(cpu / max(s.built, 1))
+            ((rate, built, cpu),) = _fresh_builds(1, workers, captures, work, base, calibrations)
+            rates[workers].append(rate)
+            cpus[workers].append(cpu / max(built, 1))
             print(
-                f"  round {r + 1}, {workers} worker(s): {s.built} samples ({s.splits}) in "
-                f"{s.seconds:.1f} s = {s.samples_per_s:.2f} samples/s, {s.failed} failed; CPU "
-                f"{cpu:.1f} s in all (parent and workers) = {cpu / max(s.built, 1) * 1e3:.0f} ms "
-                "per sample"
+                f"  round {r + 1}, {workers} worker(s): {built} samples in {built / rate:.1f} s = "
+                f"{rate:.2f} samples/s; CPU {cpu:.1f} s in all (parent and workers) = "
+                f"{cpu / max(built, 1) * 1e3:.0f} ms per sample"
             )
     r1, r2 = float(np.median(rates[1])), float(np.median(rates[2]))
     pairs = ", ".join(f"{b / a:.2f}x" for a, b in zip(rates[1], rates[2], strict=True))
@@ -316,39 +310,61 @@ def _rate(captures: list[Path], work: Path, base: BuildConfig, repeat: int) -> N
     )
 
 
+def _tree_cpu() -> float:
+    """CPU seconds of this process and its descendants, the finished ones included, from /proc:
+    the pool's workers may be children of a fork server (alive), not of this process."""
+    tick = os.sysconf("SC_CLK_TCK")
+    parents: dict[int, int] = {}
+    times: dict[int, float] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            f = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        # fields after the command: state ppid ... utime stime cutime cstime (14th-17th)
+        parents[int(d.name)] = int(f[1])
+        times[int(d.name)] = sum(int(v) for v in f[11:15]) / tick
+    total, todo = 0.0, [os.getpid()]
+    while todo:
+        pid = todo.pop()
+        total += times.get(pid, 0.0)
+        todo += [c for c, p in parents.items() if p == pid]
+    return total
+
+
 def _one_build(out: str, captures: list[str], cfg: BuildConfig, calibrations, queue) -> None:
     s = build_dataset(out, captures=captures, cfg=cfg, calibrations=calibrations)
-    queue.put(s.samples_per_s)
+    queue.put((s.samples_per_s, s.built, _tree_cpu()))
 
 
-def _two_builds_at_once(captures, work: Path, base: BuildConfig, calibrations) -> float:
-    """Samples/s of two 1-worker builds of the same captures run side by side (spawned, like the
-    pool's workers), added up; each build times itself, as build_dataset does for the pool."""
+def _fresh_builds(n: int, workers: int, captures, work: Path, base: BuildConfig, calibrations):
+    """[(samples/s, samples, CPU seconds of the process and its pool)] of `n` builds of the
+    captures run side by side, each in a new spawned process (its imports are its own, as for
+    a user's `lead-build-dataset`), each timed by build_dataset itself."""
     ctx = multiprocessing.get_context("spawn")
     queue = ctx.Queue()
-    cfg = base.model_copy(update={"workers": 1})
-    outs = [work / f"ds_alone_{k}" for k in range(2)]
+    cfg = base.model_copy(update={"workers": workers})
+    outs = [work / f"ds_{workers}w_{k}" for k in range(n)]
     for o in outs:
         shutil.rmtree(o, ignore_errors=True)
     procs = [ctx.Process(target=_one_build, args=(str(o), [str(c) for c in captures], cfg,
                                                    calibrations or None, queue)) for o in outs]  # fmt: skip
     for p in procs:
         p.start()
+    results = []
+    while len(results) < n:
+        try:
+            results.append(queue.get(timeout=1.0))
+        except Exception:  # queue.Empty: is a build dead?
+            if any(p.exitcode not in (None, 0) for p in procs):
+                raise SystemExit("a benchmark build failed") from None
     for p in procs:
         p.join()
-    if any(p.exitcode != 0 for p in procs):
-        raise SystemExit("a side-by-side build failed")
     for o in outs:
         shutil.rmtree(o, ignore_errors=True)
-    return queue.get() + queue.get()
-
-
-def _children_cpu() -> float:
-    """CPU seconds (user + system) of the finished child processes (the pool's workers)."""
-    import resource
-
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return r.ru_utime + r.ru_stime
+    return results
 
 
 def main() -> None:

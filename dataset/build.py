@@ -283,6 +283,12 @@ def run_task(task: LeadTask | KittiTask, ds: str, cfg: BuildConfig) -> TaskResul
         return TaskResult(task.sample_id, None, msg, time.perf_counter() - t0)
 
 
+def run_batch(tasks: Sequence[LeadTask | KittiTask], ds: str, cfg: BuildConfig) -> list[TaskResult]:
+    """`run_task` over tasks in a row, in one worker: consecutive frames share their
+    neighbours' images, which the first of them stores (two workers would both encode them)."""
+    return [run_task(t, ds, cfg) for t in tasks]
+
+
 def _write_depth(ds: Path, rel: str, depth: np.ndarray, fsync: bool, stats: dict) -> None:
     from dataset.card import DepthStats
 
@@ -912,8 +918,9 @@ WAIT = _Wait()
 
 
 class Executor(Protocol):
-    """Runs `run_task` over tasks and yields results as they finish (any order). The stream
-    may yield `WAIT` while tasks are pending: take no more until one of them finishes."""
+    """Runs `run_batch` over batches (tuples of tasks) and yields the tasks' results as they
+    finish (any order). The stream may yield `WAIT` while batches are pending: take no more
+    until one of them finishes."""
 
     def run(self, tasks: Iterable, ds: str, cfg: BuildConfig) -> Iterator[TaskResult]: ...
 
@@ -927,10 +934,26 @@ def _one_opencv_thread() -> None:
     cv2.setNumThreads(1)
 
 
+# What every worker imports: a fork server loads it once, and the workers fork from it.
+_WORKER_MODULES = ["dataset.build", "dataset.card", "dataset.tls", "rig.camera", "rig.geometry",
+                   "cv2", "tifffile", "scipy.ndimage", "laspy"]  # fmt: skip
+
+
+def _worker_context() -> multiprocessing.context.BaseContext:
+    """A fork server where the platform has one, else spawn; never a plain fork (the parent may
+    hold threads, e.g. a progress bar). Spawned workers import the stack each; forked from the
+    server, which imports it once, they start at once: on 2 cores that is ~1 s of CPU a worker,
+    3 % of the demo build."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(_WORKER_MODULES)
+    return ctx
+
+
 class LocalExecutor:
-    """In-process for one worker; otherwise a pool of spawned processes (no fork: the parent
-    may hold threads, e.g. a progress bar). At most `workers * in_flight` tasks are pending, so
-    LiDAR windows do not pile up in memory."""
+    """In-process for one worker; otherwise a pool of processes (`_worker_context`). At most
+    `workers * in_flight` batches are pending, so LiDAR windows do not pile up in memory."""
 
     def __init__(self, workers: int, in_flight: int = 4, address: str | None = None) -> None:
         self.workers, self.in_flight = workers, in_flight
@@ -947,19 +970,20 @@ class LocalExecutor:
             cv2.setNumThreads(1)
             try:
                 with threadpool_limits(limits=1):
-                    for t in tasks:
-                        if t is WAIT:  # each task finished before the next was taken
+                    for batch in tasks:
+                        if batch is WAIT:  # each task finished before the next was taken
                             raise BuildError("the task stream waits, with no task pending")
-                        yield run_task(t, ds, cfg)
+                        for t in batch:
+                            yield run_task(t, ds, cfg)
             finally:
                 cv2.setNumThreads(saved_cv)
             return
-        ctx = multiprocessing.get_context("spawn")
-        # one library thread per worker: OpenMP/BLAS (read from the environment when a spawned
-        # worker loads them) and OpenCV would otherwise each take every core, and N workers
+        # one library thread per worker: OpenMP/BLAS (read from the environment when a worker's
+        # process loads them) and OpenCV would otherwise each take every core, and N workers
         # oversubscribe the machine N times over
         saved = {k: os.environ.get(k) for k in _THREAD_VARS}
         os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))
+        ctx = _worker_context()
         pool = cf.ProcessPoolExecutor(
             max_workers=self.workers, mp_context=ctx, initializer=_one_opencv_thread
         )
@@ -976,14 +1000,14 @@ class LocalExecutor:
                     elif t is WAIT:
                         break
                     else:
-                        pending.add(pool.submit(run_task, t, ds, cfg))
+                        pending.add(pool.submit(run_batch, t, ds, cfg))
                 if not pending:
                     if not exhausted:
                         raise BuildError("the task stream waits, with no task pending")
                     break
                 done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
                 for fut in done:
-                    yield fut.result()
+                    yield from fut.result()
         except cf.process.BrokenProcessPool:
             raise BuildError(
                 "a worker process died (killed, out of memory, or the main script lacks the "
@@ -999,8 +1023,8 @@ class LocalExecutor:
 
 
 class RayExecutor:
-    """The same `run_task` as Ray remote calls (a cluster at `address`, or a local instance with
-    `workers` CPUs); at most `workers * in_flight` calls are pending."""
+    """The same `run_batch` as Ray remote calls (a cluster at `address`, or a local instance
+    with `workers` CPUs); at most `workers * in_flight` calls are pending."""
 
     def __init__(self, workers: int, in_flight: int = 4, address: str | None = None) -> None:
         try:
@@ -1018,7 +1042,7 @@ class RayExecutor:
             ray.init(include_dashboard=False, log_to_driver=False, **kwargs)
             started = True
         try:
-            remote = ray.remote(num_cpus=1)(run_task)
+            remote = ray.remote(num_cpus=1)(run_batch)
             cfg_ref = ray.put(cfg)
             pending: list = []
             it = iter(tasks)
@@ -1039,7 +1063,7 @@ class RayExecutor:
                     break
                 done, pending = ray.wait(pending, num_returns=1)
                 for ref in done:
-                    yield ray.get(ref)
+                    yield from ray.get(ref)
         finally:
             if started:
                 ray.shutdown()
@@ -1057,10 +1081,12 @@ class StationGate:
     held back until it finishes, read it instead of each worker computing it anew. The other
     tasks flow past the held ones, and the stream is read `lookahead` tasks ahead so that a
     station's first frame starts early, while there is other work for the other workers.
-    Call `finished(sample_id)` for each result."""
+    Yields batches (tuples) of up to `batch` consecutive tasks, a station's first frame alone,
+    and `WAIT`; call `finished(sample_id)` for each result."""
 
-    def __init__(self, tasks: Iterable, lookahead: int = 64) -> None:
+    def __init__(self, tasks: Iterable, lookahead: int = 64, batch: int = 8) -> None:
         self._tasks, self._lookahead = tasks, max(int(lookahead), 1)
+        self._batch = max(int(batch), 1)
         self._leaders: dict[str, str] = {}  # sample id of a station's first task -> station
         self._held: dict[str, list] = {}  # station -> its tasks waiting for the first one
         self._open: set[str] = set()  # stations whose view is there (or failed to be made)
@@ -1091,15 +1117,18 @@ class StationGate:
                 else:
                     self._leaders[t.sample_id] = key
                     self._held[key] = []
-                    yield t
+                    yield (t,)
             if self._ready:
-                yield self._ready.popleft()
+                yield self._take(self._ready)
             elif ahead:
-                yield ahead.popleft()
+                yield self._take(ahead)
             elif self._held:
                 yield WAIT
             else:
                 return
+
+    def _take(self, queue: deque) -> tuple:
+        return tuple(queue.popleft() for _ in range(min(self._batch, len(queue))))
 
 
 @dataclass(frozen=True)

@@ -391,30 +391,38 @@ def test_station_gate_runs_each_stations_first_frame_alone_and_lets_others_pass(
     a, b = _Station("A"), _Station("B")
     tasks = [_Task("t0"), _Task("a0", station=a), _Task("a1", station=a), _Task("a2", station=a),
              _Task("t1"), _Task("b0", station=b), _Task("b1", station=b)]  # fmt: skip
-    gate = StationGate(tasks, lookahead=1)
+    gate = StationGate(tasks, lookahead=1, batch=1)
     it = iter(gate)
-    got = [next(it).sample_id for _ in range(3)]
+
+    def ids(batch) -> list[str]:
+        return [t.sample_id for t in batch]
+
+    got = [ids(next(it)) for _ in range(3)]
     # a0 leads station A; a1 and a2 wait for it, and the drive frames t0 and t1 pass them.
-    assert got == ["t0", "a0", "t1"]
-    assert next(it).sample_id == "b0"  # B's first frame, found by reading ahead
+    assert got == [["t0"], ["a0"], ["t1"]]
+    assert ids(next(it)) == ["b0"]  # B's first frame, found by reading ahead
     assert next(it) is WAIT  # everything else waits on a0 and b0
     gate.finished("t0")  # not a leader: releases nothing
     assert next(it) is WAIT
     gate.finished("a0")
-    assert [next(it).sample_id for _ in range(2)] == ["a1", "a2"]
+    assert [ids(next(it)) for _ in range(2)] == [["a1"], ["a2"]]
     assert next(it) is WAIT
     gate.finished("b0")
-    assert [t.sample_id for t in it] == ["b1"]  # then the stream ends
+    assert [ids(b) for b in it] == [["b1"]]  # then the stream ends
 
 
-def test_station_gate_reads_ahead_to_start_a_late_station_early():
+def test_station_gate_batches_consecutive_tasks_and_starts_a_late_station_early():
     from dataset.build import StationGate
 
     late = _Station("late")
-    tasks = [_Task(f"t{i}") for i in range(10)] + [_Task("s0", station=late)]
-    order = []
-    gate = StationGate(tasks, lookahead=16)
-    for t in gate:
-        order.append(t.sample_id)
-        gate.finished(t.sample_id)
-    assert order[0] == "s0" and sorted(order[1:]) == [f"t{i}" for i in range(10)]
+    tasks = [_Task(f"t{i}") for i in range(10)] + [_Task(f"s{i}", station=late) for i in range(5)]
+    batches = []
+    gate = StationGate(tasks, lookahead=16, batch=4)
+    for batch in gate:
+        batches.append([t.sample_id for t in batch])
+        for t in batch:
+            gate.finished(t.sample_id)
+    # the station's first frame before the drive frames that precede it; then batches of up to
+    # four consecutive tasks in stream order, each task once (s0 finished before s1 was read)
+    assert batches == [["s0"], ["t0", "t1", "t2", "t3"], ["t4", "t5", "t6", "t7"],
+                       ["t8", "t9", "s1", "s2"], ["s3", "s4"]]  # fmt: skip
