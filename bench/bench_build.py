@@ -9,7 +9,8 @@ Captures: --capture folders as given, else one simulated capture per seed of --s
 seeds: tests and the demo use 0, 1, 5 and 7), simulated into --cache (reused when there).
 Rate: all the captures are built into one dataset from scratch, with 1 worker and then 2
 workers of the process pool, --repeat rounds; prints samples/s of each run, the medians and
-their ratio (target >= 1.7x). The machine's other load moves single runs by 15 % or more.
+the median of the rounds' ratios (target >= 1.7x), and the ceiling of this machine: two
+independent 1-worker builds side by side. The machine's other load moves single runs by 15 %.
 Ground truth: every station frame of every capture is made by `dataset.build.
 ground_truth_stages` (the build's own steps) and scored against truth/depth (mean relative
 error, share of leaks off by > 5 %, coverage of the pixels with a true depth within 300 m;
@@ -291,9 +292,17 @@ def _rate(captures: list[Path], work: Path, base: BuildConfig, repeat: int) -> N
                 f"{cpu / max(built, 1) * 1e3:.0f} ms per sample"
             )
     r1, r2 = float(np.median(rates[1])), float(np.median(rates[2]))
-    pairs = ", ".join(f"{b / a:.2f}x" for a, b in zip(rates[1], rates[2], strict=True))
-    print(f"  samples/s, median of {repeat}: 1 worker {r1:.2f}, 2 workers {r2:.2f}")
-    print(f"  scaling 2 workers / 1 worker: {r2 / r1:.2f}x (target >= 1.7x); per round {pairs}")
+    ratios = [b / a for a, b in zip(rates[1], rates[2], strict=True)]
+    print(
+        f"  samples/s, median of {repeat}: 1 worker {r1:.2f}, 2 workers {r2:.2f} ({r2 / r1:.2f}x)"
+    )
+    # Each round's two builds run minutes apart at most, so their ratio is freer of the
+    # machine's drifting load than a ratio of medians taken across rounds.
+    print(
+        f"  scaling 2 workers / 1 worker, median of the rounds' ratios: "
+        f"{float(np.median(ratios)):.2f}x (target >= 1.7x); per round "
+        + ", ".join(f"{x:.2f}x" for x in ratios)
+    )
     # Two processes that share nothing bound what any pool can reach on this machine: when both
     # cores run, each runs slower (shared caches and memory bandwidth, the host's other load).
     c = float(np.median(ceiling))
