@@ -371,8 +371,6 @@ def _fresh_builds(n: int, workers: int, captures, work: Path, base: BuildConfig,
                 raise SystemExit("a benchmark build failed") from None
     for p in procs:
         p.join()
-    for o in outs:
-        shutil.rmtree(o, ignore_errors=True)
     return results
 
 

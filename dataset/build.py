@@ -11,7 +11,7 @@ write the split files and the dataset card.
 A station's frames share its costly part (`StationView`: the TLS render, the scanner-shadow
 check, the motion masks of its frames): the first frame of a station runs alone and leaves the
 view in DS/.cache, the station's other frames wait for it (`StationGate`) and read it, and the
-drive frames flow past them meanwhile. The cache goes when the build ends.
+drive frames flow past them meanwhile. The cache is cleared when a build starts and ends.
 
 Safety and resumability: a task writes its files under temporary names and renames them; only
 the parent process appends manifest lines, after the task returned with every file in place.
@@ -26,6 +26,7 @@ function runs in-process, in a spawned process pool, or on a Ray cluster.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import functools
 import hashlib
 import io
@@ -33,6 +34,7 @@ import math
 import multiprocessing
 import os
 import shutil
+import sys
 import time
 import zipfile
 import zlib
@@ -445,7 +447,7 @@ def _in_camera(points: np.ndarray, T: np.ndarray) -> np.ndarray:
 # Bump when the station view's contents or their computation change: a resumed build must not
 # reuse views cached by another version.
 _VIEW_VERSION = 1
-STATION_CACHE = Path(".cache") / "stations"  # under DS; removed when a build finishes
+STATION_CACHE = Path(".cache") / "stations"  # under DS; cleared when a build starts and ends
 
 
 @dataclass(frozen=True)
@@ -474,20 +476,29 @@ class StationView:
     moved: np.ndarray
 
     def to_bytes(self) -> bytes:
+        """An .npz; the masks bit-packed (a 300-frame station at 1536x1024 is 59 MB, not 470)."""
         buf = io.BytesIO()
-        np.savez(buf, rendered=self.rendered, seen=self.seen, n_points=self.n_points,
-                 has_times=self.has_times, pixel=self.pixel, z=self.z, times_ns=self.times_ns,
-                 motion_paths=np.asarray(self.motion_paths, dtype=str),
-                 motion_times_ns=self.motion_times_ns, moved=self.moved)  # fmt: skip
+        np.savez(buf, rendered=self.rendered, seen=np.packbits(self.seen, axis=None),
+                 n_points=self.n_points, has_times=self.has_times, pixel=self.pixel, z=self.z,
+                 times_ns=self.times_ns, motion_paths=np.asarray(self.motion_paths, dtype=str),
+                 motion_times_ns=self.motion_times_ns, moved=np.packbits(self.moved, axis=None),
+                 moved_shape=np.asarray(self.moved.shape, np.int64))  # fmt: skip
         return buf.getvalue()
 
     @classmethod
     def from_file(cls, path: Path) -> StationView:
         with np.load(path, allow_pickle=False) as z:
+            rendered = z["rendered"]
+            shape = tuple(int(v) for v in z["moved_shape"])
+
+            def unpack(bits: np.ndarray, sh: tuple[int, ...]) -> np.ndarray:
+                return np.unpackbits(bits, count=math.prod(sh)).astype(bool).reshape(sh)
+
             return cls(
-                z["rendered"], z["seen"], int(z["n_points"]), bool(z["has_times"]), z["pixel"],
-                z["z"], z["times_ns"], tuple(str(p) for p in z["motion_paths"]),
-                z["motion_times_ns"], z["moved"],
+                rendered, unpack(z["seen"], rendered.shape), int(z["n_points"]),
+                bool(z["has_times"]), z["pixel"], z["z"], z["times_ns"],
+                tuple(str(p) for p in z["motion_paths"]), z["motion_times_ns"],
+                unpack(z["moved"], shape),
             )  # fmt: skip
 
 
@@ -562,7 +573,9 @@ def station_view(task: LeadTask, g: GroundTruthConfig, cache: Path | None = None
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             pass  # torn by a crash of the file system: made again
     view = _compute_view(task, g)
-    store.atomic_write(path, view.to_bytes(), fsync=False)  # a lost cache is only made again
+    # full disk, no permission: the other frames compute the view themselves
+    with contextlib.suppress(OSError):
+        store.atomic_write(path, view.to_bytes(), fsync=False)
     return view
 
 
@@ -928,10 +941,14 @@ class Executor(Protocol):
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _one_opencv_thread() -> None:
+def _one_library_thread() -> None:
+    """A pool worker's initializer: one OpenCV and one BLAS/OpenMP thread, whatever the
+    environment was when the fork server started (another pool of the process may have)."""
     import cv2
+    from threadpoolctl import threadpool_limits
 
     cv2.setNumThreads(1)
+    threadpool_limits(limits=1)
 
 
 # What every worker imports: a fork server loads it once, and the workers fork from it.
@@ -981,11 +998,14 @@ class LocalExecutor:
         # one library thread per worker: OpenMP/BLAS (read from the environment when a worker's
         # process loads them) and OpenCV would otherwise each take every core, and N workers
         # oversubscribe the machine N times over
-        saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+        saved = {k: os.environ.get(k) for k in (*_THREAD_VARS, "PYTHONPATH")}
         os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))
+        # Python 3.11's fork server ignores the parent's sys.path: hand it over as PYTHONPATH,
+        # or a project run from a checkout (sys.path.insert) would not import in the workers
+        os.environ["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
         ctx = _worker_context()
         pool = cf.ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=ctx, initializer=_one_opencv_thread
+            max_workers=self.workers, mp_context=ctx, initializer=_one_library_thread
         )
         try:
             pending: set[cf.Future] = set()
@@ -1080,30 +1100,46 @@ class StationGate:
     shared part of its samples, `StationView`) and caches it, and the station's other frames,
     held back until it finishes, read it instead of each worker computing it anew. The other
     tasks flow past the held ones, and the stream is read `lookahead` tasks ahead so that a
-    station's first frame starts early, while there is other work for the other workers.
-    Yields batches (tuples) of up to `batch` consecutive tasks, a station's first frame alone,
-    and `WAIT`; call `finished(sample_id)` for each result."""
+    station's first frame starts early, while there is other work for the other workers; at
+    most `max_held` tasks wait (each carries its LiDAR window). A first frame that fails hands
+    the lead to the station's next frame. Yields batches (tuples) of up to `batch` consecutive
+    tasks, a station's first frame alone, and `WAIT`; call `finished(sample_id, ok)` for each
+    result."""
 
-    def __init__(self, tasks: Iterable, lookahead: int = 64, batch: int = 8) -> None:
+    def __init__(
+        self, tasks: Iterable, lookahead: int = 64, batch: int = 8, max_held: int = 256
+    ) -> None:
         self._tasks, self._lookahead = tasks, max(int(lookahead), 1)
-        self._batch = max(int(batch), 1)
+        self._batch, self._max_held = max(int(batch), 1), max(int(max_held), 1)
         self._leaders: dict[str, str] = {}  # sample id of a station's first task -> station
-        self._held: dict[str, list] = {}  # station -> its tasks waiting for the first one
+        self._held: dict[str, deque] = {}  # station -> its tasks waiting for the first one
+        self._n_held = 0
         self._open: set[str] = set()  # stations whose view is there (or failed to be made)
-        self._ready: deque = deque()
+        self._ready: deque = deque()  # released tasks; a new leader (a 1-tuple) goes first
 
-    def finished(self, sample_id: str) -> None:
+    def finished(self, sample_id: str, ok: bool = True) -> None:
         key = self._leaders.pop(sample_id, None)
-        if key is not None:
+        if key is None:
+            return
+        held = self._held.pop(key)
+        self._n_held -= len(held)
+        if ok or not held:
             self._open.add(key)
-            self._ready.extend(self._held.pop(key))
+            self._ready.extend(held)
+            return
+        # the view may not have been made: the next frame leads, the rest still wait
+        lead = held.popleft()
+        self._leaders[lead.sample_id] = key
+        self._held[key] = held
+        self._n_held += len(held)
+        self._ready.appendleft((lead,))
 
     def __iter__(self) -> Iterator:
         it = iter(self._tasks)
         ahead: deque = deque()  # tasks read ahead, free to run
         exhausted = False
         while True:
-            while not exhausted and len(ahead) < self._lookahead:
+            while not exhausted and len(ahead) < self._lookahead and self._n_held < self._max_held:
                 t = next(it, None)
                 if t is None:
                     exhausted = True
@@ -1114,11 +1150,14 @@ class StationGate:
                     ahead.append(t)
                 elif key in self._held:
                     self._held[key].append(t)
+                    self._n_held += 1
                 else:
                     self._leaders[t.sample_id] = key
-                    self._held[key] = []
+                    self._held[key] = deque()
                     yield (t,)
-            if self._ready:
+            if self._ready and isinstance(self._ready[0], tuple):
+                yield self._ready.popleft()
+            elif self._ready:
                 yield self._take(self._ready)
             elif ahead:
                 yield self._take(ahead)
@@ -1128,7 +1167,10 @@ class StationGate:
                 return
 
     def _take(self, queue: deque) -> tuple:
-        return tuple(queue.popleft() for _ in range(min(self._batch, len(queue))))
+        out = []
+        while queue and len(out) < self._batch and not isinstance(queue[0], tuple):
+            out.append(queue.popleft())
+        return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -1149,6 +1191,12 @@ class BuildSummary:
     @property
     def samples_per_s(self) -> float:
         return self.built / self.seconds if self.seconds > 0 else 0.0
+
+
+def _clear_station_cache(ds: Path) -> None:
+    shutil.rmtree(ds / STATION_CACHE, ignore_errors=True)
+    with contextlib.suppress(OSError):
+        (ds / STATION_CACHE.parent).rmdir()  # only when nothing else is in it
 
 
 _CARD_STATS_MAX = 100_000  # depth maps whose card figures the build keeps (others are read)
@@ -1177,6 +1225,9 @@ def build_dataset(
     t0 = time.perf_counter()
     out = store.init_dataset(out)
     store.remove_stale_temporaries(out)
+    # Views left by a killed build are not trusted: a station's frame files may have changed
+    # since. Remaking them costs a resume one view per station.
+    _clear_station_cache(out)
     report = progress or (lambda *a: None)
     with store.ManifestWriter(out) as manifest:
         done_ids = {r.id for r in store.complete_records(out, store.read_manifest(out))}
@@ -1209,7 +1260,7 @@ def build_dataset(
         report("build", 0, len(to_run), None)
         gate = StationGate(todo())
         for res in executor.run(gate, str(out), cfg):
-            gate.finished(res.sample_id)
+            gate.finished(res.sample_id, ok=res.record is not None)
             task_s += res.seconds
             if res.record is not None and not store.complete_records(out, [res.record]):
                 res = TaskResult(res.sample_id, None, "files missing after the task", res.seconds)
@@ -1225,7 +1276,7 @@ def build_dataset(
         records = sorted(store.complete_records(out, store.read_manifest(out)), key=lambda r: r.id)
         manifest.rewrite(records)
         counts = store.write_splits(out, records)
-    shutil.rmtree(out / STATION_CACHE.parts[0], ignore_errors=True)  # kept only for a resume
+    _clear_station_cache(out)
     from dataset import card
 
     card.write_card(

@@ -330,27 +330,39 @@ def test_station_frames_built_by_two_workers_match_one_and_leave_no_cache(tiny_c
     assert not (two / ".cache").exists()  # the station views live only while the build runs
 
 
-def test_a_torn_station_view_in_the_cache_is_computed_again(tiny_capture, tmp_path):
-    from dataset.build import STATION_CACHE, _view_key, plan_capture
+def test_each_station_view_is_computed_once_and_read_by_the_other_frames(tiny_capture, tmp_path,
+                                                                        monkeypatch):  # fmt: skip
+    from dataset import build
+
+    calib, _ = _truth_calibration(tiny_capture)
+    computed = []
+    real = build._compute_view
+    monkeypatch.setattr(build, "_compute_view", lambda t, g: computed.append(t.station.name)
+                        or real(t, g))  # fmt: skip
+    build._cached_view.cache_clear()
+    s = build_dataset(tmp_path / "ds", captures=[str(tiny_capture)], cfg=_cfg(kitti=KittiConfig()),
+                      calibrations={str(tiny_capture): calib})  # fmt: skip
+    stations = {r.source.station for r in store.read_manifest(tmp_path / "ds") if r.gt}
+    assert s.splits["test"] > len(stations) >= 2
+    assert sorted(computed) == sorted(stations)  # once per station, by its first frame
+    info = build._cached_view.cache_info()
+    assert info.misses == len(stations) and info.hits == s.splits["test"] - 2 * len(stations)
+
+
+def test_a_torn_station_view_in_the_cache_is_made_again_and_rewritten(tiny_capture, tmp_path):
+    from dataset.build import StationView, _compute_view, _view_key, plan_capture, station_view
 
     calib, _ = _truth_calibration(tiny_capture)
     cfg = _cfg(kitti=KittiConfig())
-    calibs = {str(tiny_capture): calib}
-    clean = tmp_path / "clean"
-    build_dataset(clean, captures=[str(tiny_capture)], cfg=cfg, calibrations=calibs)
-    torn = tmp_path / "torn"
-    stations = {}
-    for t in plan_capture(tiny_capture, cfg, calib).tasks():
-        if t.station is not None:
-            stations.setdefault(t.station.name, _view_key(t, cfg.ground_truth))
-    assert stations
-    for key in stations.values():  # what a crash of the file system could leave
-        path = torn / STATION_CACHE / f"{key}.npz"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(b"PK\x03\x04 not a whole npz file")
-    s = build_dataset(torn, captures=[str(tiny_capture)], cfg=cfg, calibrations=calibs)
-    assert s.failed == 0
-    assert _tree_hashes(torn) == _tree_hashes(clean)
+    task = next(t for t in plan_capture(tiny_capture, cfg, calib).tasks() if t.station)
+    path = tmp_path / f"{_view_key(task, cfg.ground_truth)}.npz"
+    path.write_bytes(b"PK\x03\x04 not a whole npz file")  # what a crash of the disk could leave
+    view = station_view(task, cfg.ground_truth, tmp_path)
+    truth = _compute_view(task, cfg.ground_truth)
+    back = StationView.from_file(path)  # rewritten whole
+    for v in (view, back):
+        assert np.array_equal(v.rendered, truth.rendered) and np.array_equal(v.moved, truth.moved)
+        assert np.array_equal(v.seen, truth.seen) and v.n_points == truth.n_points
 
 
 def test_station_view_roundtrips_through_its_file(tmp_path):
@@ -409,6 +421,44 @@ def test_station_gate_runs_each_stations_first_frame_alone_and_lets_others_pass(
     assert next(it) is WAIT
     gate.finished("b0")
     assert [ids(b) for b in it] == [["b1"]]  # then the stream ends
+
+
+def test_station_gate_hands_the_lead_on_when_a_first_frame_fails():
+    from dataset.build import WAIT, StationGate
+
+    a = _Station("A")
+    gate = StationGate([_Task(f"a{i}", station=a) for i in range(4)], batch=8)
+    it = iter(gate)
+    assert [t.sample_id for t in next(it)] == ["a0"]
+    assert next(it) is WAIT
+    gate.finished("a0", ok=False)  # e.g. no LiDAR point in its window: no view was made
+    assert [t.sample_id for t in next(it)] == ["a1"]  # the next frame leads, alone
+    assert next(it) is WAIT
+    gate.finished("a1", ok=True)
+    assert [[t.sample_id for t in b] for b in it] == [["a2", "a3"]]
+
+
+def test_station_gate_holds_at_most_max_held_tasks():
+    from dataset.build import WAIT, StationGate
+
+    a = _Station("A")
+    read = []
+
+    def stream():
+        for i in range(100):
+            read.append(i)
+            yield _Task(f"a{i}", station=a)
+        for i in range(5):
+            yield _Task(f"t{i}")
+
+    gate = StationGate(stream(), lookahead=4, max_held=10)
+    it = iter(gate)
+    assert [t.sample_id for t in next(it)] == ["a0"]
+    assert next(it) is WAIT  # the drive frames behind the held ones are not read yet
+    assert len(read) == 11  # the leader and ten held
+    gate.finished("a0")
+    ids = [t.sample_id for b in it for t in b]
+    assert ids == [f"a{i}" for i in range(1, 100)] + [f"t{i}" for i in range(5)]
 
 
 def test_station_gate_batches_consecutive_tasks_and_starts_a_late_station_early():
