@@ -3,6 +3,7 @@ reporting, executors, and a build from a simulated capture."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import os
@@ -476,3 +477,43 @@ def test_station_gate_batches_consecutive_tasks_and_starts_a_late_station_early(
     # four consecutive tasks in stream order, each task once (s0 finished before s1 was read)
     assert batches == [["s0"], ["t0", "t1", "t2", "t3"], ["t4", "t5", "t6", "t7"],
                        ["t8", "t9", "s1", "s2"], ["s3", "s4"]]  # fmt: skip
+
+
+def test_a_killed_two_worker_capture_build_resumes_to_the_clean_dataset(tiny_capture, tmp_path):
+    # The station cache, the gate and the batches in flight when the build dies.
+    calib, _ = _truth_calibration(tiny_capture)
+    cfg = _cfg(kitti=KittiConfig(), fsync=True)
+    calibs = {str(tiny_capture): calib}
+    clean = tmp_path / "clean"
+    total = build_dataset(clean, captures=[str(tiny_capture)], cfg=cfg, calibrations=calibs).built
+    killed = tmp_path / "killed"
+    code = (
+        "import sys\n"
+        f"sys.path.insert(0, {str(ROOT)!r})\n"
+        "from dataset.build import BuildConfig, build_dataset\n"
+        "from tests.dataset.test_build import _truth_calibration\n"
+        "if __name__ == '__main__':\n"
+        "    calib, _ = _truth_calibration(__import__('pathlib').Path(sys.argv[2]))\n"
+        "    build_dataset(sys.argv[1], captures=[sys.argv[2]], cfg=BuildConfig(workers=2),\n"
+        "                  calibrations={sys.argv[2]: calib})\n"
+    )
+    script = tmp_path / "build.py"
+    script.write_text(code)
+    proc = subprocess.Popen([sys.executable, str(script), str(killed), str(tiny_capture)], cwd=ROOT,
+                            start_new_session=True)  # fmt: skip
+    manifest = killed / store.MANIFEST_FILE
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if manifest.is_file() and manifest.read_bytes().count(b"\n") >= total // 3:
+            break
+        time.sleep(0.002)
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)  # the parent, the fork server and the workers
+    proc.wait()
+    lines = manifest.read_bytes().count(b"\n")
+    assert total // 3 <= lines < total, "the build was not killed midway"
+    recs = store.read_manifest(killed)
+    assert store.complete_records(killed, recs) == recs
+    s = build_dataset(killed, captures=[str(tiny_capture)], cfg=cfg, calibrations=calibs)
+    assert s.skipped == len(recs) and s.built == total - len(recs) and s.failed == 0
+    assert _tree_hashes(killed) == _tree_hashes(clean)
