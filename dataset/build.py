@@ -53,6 +53,7 @@ from dataset import store
 from dataset.errors import DatasetError
 from rig.camera import Intrinsics
 from rig.errors import LeadError
+from rig.geometry import invert, transform_points
 
 CALIBRATION_FILE = "calibration.yaml"
 
@@ -430,18 +431,6 @@ def _load_scan(path: str, step_deg: float | None) -> _Scan:
     return _Scan(pts, rd.tls_point_spacing(pts, step), rd.ScanView.of(pts, step), step, times)
 
 
-def _in_camera(points: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """points (N, 3) float64 mapped by T (4, 4), as (N, 3) float32."""
-    R = T[:3, :3]
-    # Column by column rather than a (N, 3) @ (3, 3) product: BLAS threads only add overhead
-    # to such a thin product (and fight over the cores the worker pool already uses).
-    out = np.empty(points.shape, dtype=np.float32)
-    for k in range(3):
-        out[:, k] = (points[:, 0] * R[k, 0] + points[:, 1] * R[k, 1] + points[:, 2] * R[k, 2]
-                     + T[k, 3])  # fmt: skip
-    return out
-
-
 # --- what a station's still camera sees ------------------------------------------------------
 
 # Bump when the station view's contents or their computation change: a resumed build must not
@@ -519,7 +508,7 @@ def _compute_view(task: LeadTask, g: GroundTruthConfig) -> StationView:
     st = task.station
     scan = _load_scan(st.scan, g.tls_angular_step_deg)
     T_cam_tls = np.ascontiguousarray(task.T_cam_lidar @ st.T_lidar_tls, dtype=np.float64)
-    pts = _in_camera(scan.points, T_cam_tls)
+    pts = transform_points(T_cam_tls, scan.points).astype(np.float32)
     res = rd.render_ground_truth(
         task.intrinsics, pts, scan.spacing, splat_scale=g.splat_scale,
         max_splat_px=g.max_splat_px, occlusion_threshold=g.occlusion_threshold,
@@ -531,8 +520,6 @@ def _compute_view(task: LeadTask, g: GroundTruthConfig) -> StationView:
     )  # fmt: skip
     seen = np.ones(res.depth.shape, dtype=bool)
     if g.seen_through:
-        from rig.geometry import invert
-
         seen = rd.seen_through(task.intrinsics, res.depth, scan.view, invert(T_cam_tls),
                                step_factor=g.seen_through_step)  # fmt: skip
     pixel, z, times = np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, np.int64)
@@ -549,7 +536,7 @@ def _compute_view(task: LeadTask, g: GroundTruthConfig) -> StationView:
 
 
 @functools.lru_cache(maxsize=2)
-def _cached_view(path: str, key: str) -> StationView:
+def _cached_view(path: str) -> StationView:  # the name holds the digest of the inputs
     return StationView.from_file(Path(path))
 
 
@@ -569,7 +556,7 @@ def station_view(task: LeadTask, g: GroundTruthConfig, cache: Path | None = None
     path = cache / f"{key}.npz"
     if path.is_file():
         try:
-            return _cached_view(str(path), key)
+            return _cached_view(str(path))
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             pass  # torn by a crash of the file system: made again
     view = _compute_view(task, g)

@@ -115,10 +115,6 @@ class MiFrame:
     bins: np.ndarray
     greys: tuple[np.ndarray, ...]
 
-    @property
-    def weights(self) -> np.ndarray:  # one per point, as EdgeFrame's (for the bootstrap)
-        return np.ones(len(self.bins), np.float32)
-
 
 @dataclass(frozen=True)
 class Refinement:
@@ -362,7 +358,7 @@ def _maximise(frames, intrinsics, T0, cfg: RefineConfig, picks=None, fine_only=F
 def refine(frames: list, intrinsics: Intrinsics, T_cam_lidar: np.ndarray,
            cfg: RefineConfig) -> Refinement:  # fmt: skip
     """Maximise the score from `T_cam_lidar`; apply when it gains `cfg.gain_to_apply`."""
-    frames = [f for f in frames if len(f.weights)]
+    frames = [f for f in frames if len(f.points_lidar)]
     if not frames:
         raise DatasetError(
             "extrinsic refinement: no station frame shows "
@@ -375,7 +371,7 @@ def refine(frames: list, intrinsics: Intrinsics, T_cam_lidar: np.ndarray,
     rng = np.random.default_rng(cfg.seed)
     twists = []
     for _ in range(cfg.bootstrap):
-        picks = [rng.integers(0, len(f.weights), len(f.weights)) for f in frames]
+        picks = [rng.integers(0, len(f.points_lidar), len(f.points_lidar)) for f in frames]
         T_b = _maximise(frames, intrinsics, refined, cfg, picks, fine_only=True)
         twists.append(_twist_between(refined, T_b))
     spread = np.std(np.array(twists), axis=0)
@@ -384,13 +380,14 @@ def refine(frames: list, intrinsics: Intrinsics, T_cam_lidar: np.ndarray,
     std_deg = float(np.degrees(spread[3:]).max())
     applied = gain > min_gain and std_deg <= cfg.max_std_deg
     name = "mutual information" if mi else "edge score"
-    verdict = (
-        "applied"
-        if applied
-        else f"kept the given extrinsic (gain not above {min_gain:.0%})"
-        if gain <= min_gain
-        else f"kept the given extrinsic (bootstrap spread {std_deg:.3f} deg > {cfg.max_std_deg})"
-    )
+    if applied:
+        verdict = "applied"
+    elif gain <= min_gain:
+        verdict = f"kept the given extrinsic (gain not above {min_gain:.0%})"
+    else:
+        verdict = (
+            f"kept the given extrinsic (bootstrap spread {std_deg:.3f} deg > {cfg.max_std_deg})"
+        )
     reason = f"{name} {before:.4f} -> {after:.4f} ({gain:+.1%}), {verdict}"
     return Refinement(
         T_cam_lidar_before=np.asarray(T_cam_lidar, dtype=np.float64),

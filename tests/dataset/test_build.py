@@ -112,6 +112,23 @@ def test_two_processes_build_the_same_dataset(tmp_path):
     assert _tree_hashes(tmp_path / "one") == _tree_hashes(tmp_path / "two")
 
 
+def _kill_when_manifest_has(proc, manifest: Path, lines: int, timeout_s: float,
+                            group: bool = False) -> None:  # fmt: skip
+    """SIGKILL the build `proc` (its process group with `group`) once its manifest holds
+    `lines` lines, or when it ends or `timeout_s` passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        if manifest.is_file() and manifest.read_bytes().count(b"\n") >= lines:
+            break
+        time.sleep(0.002)
+    with contextlib.suppress(ProcessLookupError):
+        if group:
+            os.killpg(proc.pid, signal.SIGKILL)
+        else:
+            os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
 def test_kill_and_resume_gives_the_same_dataset_as_a_clean_build(tmp_path):
     root, _ = make_kitti_tree(tmp_path / "kitti", n_frames=30)
     total = plan_kitti(root, _cfg(fsync=True)).total
@@ -125,13 +142,7 @@ def test_kill_and_resume_gives_the_same_dataset_as_a_clean_build(tmp_path):
     )
     proc = subprocess.Popen([sys.executable, "-c", code, str(killed), str(root)], cwd=ROOT)
     manifest = killed / store.MANIFEST_FILE
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and proc.poll() is None:
-        if manifest.is_file() and manifest.read_bytes().count(b"\n") >= total // 4:
-            break
-        time.sleep(0.002)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    _kill_when_manifest_has(proc, manifest, total // 4, timeout_s=60)
     partial_lines = manifest.read_bytes().count(b"\n")
     assert total // 4 <= partial_lines < total, "the build was not killed midway"
     # Whatever the kill left: every complete manifest line's files exist.
@@ -502,14 +513,8 @@ def test_a_killed_two_worker_capture_build_resumes_to_the_clean_dataset(tiny_cap
     proc = subprocess.Popen([sys.executable, str(script), str(killed), str(tiny_capture)], cwd=ROOT,
                             start_new_session=True)  # fmt: skip
     manifest = killed / store.MANIFEST_FILE
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if manifest.is_file() and manifest.read_bytes().count(b"\n") >= total // 3:
-            break
-        time.sleep(0.002)
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(proc.pid, signal.SIGKILL)  # the parent, the fork server and the workers
-    proc.wait()
+    # the whole group: the parent, the fork server and the workers
+    _kill_when_manifest_has(proc, manifest, total // 3, timeout_s=120, group=True)
     lines = manifest.read_bytes().count(b"\n")
     assert total // 3 <= lines < total, "the build was not killed midway"
     recs = store.read_manifest(killed)
