@@ -860,6 +860,13 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--config", help="YAML file of evaluation settings (split, depth clamp, panels, ...)"
     )
+    parser.add_argument(
+        "--max-gt-depth",
+        type=float,
+        metavar="M",
+        help="score ground truth nearer than M metres only (default 500, the Tele-15's rated "
+        "range; 0: score all of it); overrides the config file",
+    )
     _add_version(parser)
     return _run(_eval, parser, argv)
 
@@ -872,7 +879,10 @@ def _eval(args: argparse.Namespace) -> int:
     from model.evaluate import evaluate, table_json, to_markdown, write_outputs
     from model.inference import load_checkpoint
 
-    cfg = eval_config(_load_config_file(args.config) if args.config else None)
+    overrides = dict(_load_config_file(args.config)) if args.config else {}
+    if args.max_gt_depth is not None:
+        overrides["max_gt_depth"] = None if args.max_gt_depth == 0 else args.max_gt_depth
+    cfg = eval_config(overrides)
     model = load_checkpoint(args.checkpoint, device=cfg.device)
     source = open_split(args.dataset, cfg.split)
     update, stop = _eval_progress()

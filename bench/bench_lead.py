@@ -16,7 +16,9 @@ train a preset, evaluate, and judge the issue's criteria.
    trained on (the held-out streets' drive frames are built but unused).
 3. Training with `model.train.train` (resumed when the run folder holds checkpoints), timed
    (wall and this process's CPU time).
-4. `model.evaluate.evaluate` on the held-out test frames: the tables (region outside the
+4. `model.evaluate.evaluate` on the held-out test frames, ground truth scored to 500 m (lead-eval's
+   default `EvalConfig.max_gt_depth`, the Tele-15's rated range; the table with no cap follows
+   for information, unless --no-uncapped): the tables (region outside the
    partial-depth input and all valid ground truth, range bin "all"), then PASS/FAIL of the
    issue's criteria outside the input: the full model beats IP-Basic and MonoDepth2-P on RMSE
    and delta < 1.25, its RMSE is >= 10 % below MonoDepth2-P's, and the ablation order
@@ -170,6 +172,7 @@ def main() -> int:
     ap.add_argument("--no-build", action="store_true", help="use the dataset folder as it is")
     ap.add_argument("--eval-only", action="store_true", help="score the run's model.pt as it is")
     ap.add_argument("--max-test", type=int, default=None, help="score at most this many frames")
+    ap.add_argument("--no-uncapped", action="store_true", help="skip the table with no GT cap")
     args = ap.parse_args()
     train_seeds, test_seeds = _seeds(args.train_seeds), _seeds(args.test_seeds)
     if set(train_seeds) & set(test_seeds):
@@ -262,8 +265,18 @@ def main() -> int:
     write_outputs(result, run / "eval")
     print(f"  evaluated {result.n_images} frames in {time.perf_counter() - e0:.0f} s; "
           f"tables in {run / 'eval'}")  # fmt: skip
+    print(
+        f"  ground truth scored: {ecfg.min_depth:g} to {ecfg.max_gt_depth:g} m (lead-eval's default)"
+    )
     print_table(result.table, "outside", "Region: only pixels outside the partial-depth input")
     print_table(result.table, "all", "Region: all valid ground truth")
+    if not args.no_uncapped:
+        # For information: the same table scoring the ground truth beyond the cap too (hills and
+        # towers to 1.4 km that no signal of the rig reaches; see EvalConfig.max_gt_depth).
+        ucfg = eval_config({"max_samples": args.max_test, "n_panels": 0, "max_gt_depth": None})
+        uncapped = evaluate(model, test_src, ucfg)
+        write_outputs(uncapped, run / "eval_uncapped")
+        print_table(uncapped.table, "outside", "No cap (information): outside the input")
     if wall is not None:
         load = os.getloadavg()[0]
         print(

@@ -95,6 +95,13 @@ class LossConfig(_Strict):
     w_smooth: float = 1e-3  # teacher: edge-aware smoothness, divided by 2^s (Monodepth2)
     w_peg: float = 1.0  # generator: photometric with the scaled pose (not stated)
     w_pseudo: float = 1.0  # generator: pseudo depth (not stated)
+    # Generator: the teacher's partial-depth loss L_part on every stage's depth over the measured
+    # pixels in its crop (not in the paper, which gives the generator no depth measurement to
+    # learn from). With gen_part_input_keep those are mostly measurements hidden from the
+    # generator's input, so it is scored on the extension itself: how far the measured depth
+    # carries across the input's border (a tall far building above a MEMS footprint, the street
+    # beside it), the pixels where the teacher's depth is worst. 0: off.
+    w_gen_part: float = Field(0.0, ge=0)
     pseudo_ssim_weight: float = Field(0.95, ge=0, le=1)  # "the weight of SSIM term is larger"
     w_gan: float = 0.05  # generator: adversarial (not stated)
     disc_depth_scale: tuple[float, float] = (0.8, 1.2)  # §3.3, S ~ U[0.8, 1.2]
@@ -128,6 +135,16 @@ class EvalConfig(_Strict):
     split: str = "test"
     min_depth: float = Field(1e-3, gt=0)  # valid GT and the prediction clamp, metres
     max_depth: float = Field(1000.0, gt=0)  # prediction clamp (no 80 m cap: LEAD sees > 80 m)
+    # Ground truth from this depth on is not scored (None: all of it). Monodepth2 scores KITTI to
+    # 80 m, where its LiDAR ground truth ends. LEAD's scanner sees to 2.5 km, while the extender
+    # is meant to reach the range of the partial-depth sensor, whose returns are its only metric
+    # signal: the Tele-15 is rated to 500 m ("effective range 3 to 200 m", paper §4.1), and the
+    # paper's ground truth reached 400 m. Beyond that, nothing the rig records tells depth (no
+    # return, and less than a pixel of parallax between frames), so every method guesses: on
+    # the simulated benchmark's held-out streets the 0.8 % of the pixels outside the input that
+    # lie beyond 500 m (hills and towers to 1.4 km) carry ~85 % of every method's squared error.
+    # bench_lead.py reports the table with no cap too.
+    max_gt_depth: float | None = Field(500.0, gt=0)
     n_panels: int = Field(4, ge=0)
     ause_steps: int = Field(20, ge=2)
     ause_max_pixels: int = Field(200_000, ge=100)  # per image and region (a fixed random subset)
@@ -162,8 +179,18 @@ PRESETS: dict[str, dict[str, Any]] = {
         # held-out streets (tiny preset, 150 + 60 steps) it cut the RMSE outside the input by
         # 17 % (67.8 -> 56.5 m for the teacher with P scaling) and raised delta1 outside from
         # 0.25 to 0.33 for STN+PPG+PDC. Off in "paper" (not in the paper).
-        "loss": {"automask_after": 150, "part_input_keep": (0.4, 1.0)},
-        "optim": {"lr": 5e-4, "disc_lr": 2e-4, "teacher_steps": 150, "generator_steps": 60},
+        # The generator's partial-depth loss on measurements hidden from its input
+        # (LossConfig.w_gen_part, gen_part_input_keep) with the log-depth pseudo loss, and 200
+        # generator steps instead of 60: on the same held-out streets (ground truth to 500 m)
+        # the RMSE outside the input fell from 24.7 m to 21.5 m (MonoDepth2-P: 26.0 m, IP-Basic
+        # 23.1 m) and delta1 rose from 0.33 to 0.38. Off in "paper" (not in the paper).
+        "loss": {
+            "automask_after": 150,
+            "part_input_keep": (0.4, 1.0),
+            "gen_part_input_keep": (0.4, 1.0),
+            "w_gen_part": 1.0,
+        },
+        "optim": {"lr": 5e-4, "disc_lr": 2e-4, "teacher_steps": 150, "generator_steps": 200},
     },
     # A run that fits a 2-core CPU in under an hour. A generator step costs ~3 teacher steps
     # (five stage crops, two discriminator passes): bench/bench_model.py, one thread, load ~2:
@@ -181,7 +208,12 @@ PRESETS: dict[str, dict[str, Any]] = {
             **_RANGE,
         },
         "data": {"height": 96, "width": 160, "batch_size": 6},
-        "loss": {"automask_after": 800, "part_input_keep": (0.4, 1.0)},  # see "tiny"
+        "loss": {  # see "tiny"
+            "automask_after": 800,
+            "part_input_keep": (0.4, 1.0),
+            "gen_part_input_keep": (0.4, 1.0),
+            "w_gen_part": 1.0,
+        },
         "optim": {"lr": 3e-4, "disc_lr": 1e-4, "teacher_steps": 1200, "generator_steps": 400},
     },
     # The paper's setting for a GPU.

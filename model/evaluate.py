@@ -62,6 +62,7 @@ class EvalResult:
     n_images: int
     resampling_modes: list[str]
     panels: list[Path]
+    gt_range: tuple[float, float | None] = (1e-3, None)  # metres, the scored ground truth
 
 
 def _resize_to(x: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -110,14 +111,14 @@ def evaluate(
         }
         up["ip_basic"] = ip_basic_extend(partial)
         teacher_keep.append((i, outs["teacher"][0][0, 0].float().cpu().numpy()))
-        m_factors.append(M.scale_factor("M", up["teacher"], gt, partial, min_depth=cfg.min_depth))
+        m_factors.append(M.scale_factor("M", up["teacher"], gt, partial, **_gt_range(cfg)))
         scaled = {}
         for name, (src, mode) in METHODS.items():
             if mode == "F":
                 continue
-            pred = up[src] * M.scale_factor(mode, up[src], gt, partial, min_depth=cfg.min_depth)
+            pred = up[src] * M.scale_factor(mode, up[src], gt, partial, **_gt_range(cfg))
             scaled[name] = pred
-            scores[name].append(M.score_image(pred, gt, partial, cfg.min_depth, cfg.max_depth))
+            scores[name].append(_score(pred, gt, partial, cfg))
         mode_name = s.record.resampling or ""
         by_mode.setdefault(mode_name, []).append(scores[FULL][-1])
         for name in UNCERTAIN:
@@ -153,11 +154,7 @@ def evaluate(
         partial = s.partial_depth.astype(np.float32)
         if partial.shape != gt.shape:
             partial = resize_sparse_depth(partial, *gt.shape)
-        scores["Teacher-F"].append(
-            M.score_image(
-                _resize_to(t, gt.shape) * fixed, gt, partial, cfg.min_depth, cfg.max_depth
-            )
-        )
+        scores["Teacher-F"].append(_score(_resize_to(t, gt.shape) * fixed, gt, partial, cfg))
     table = {name: M.aggregate(rows) for name, rows in scores.items()}
     modes = sorted(k for k in by_mode if k)
     if len(modes) > 1:
@@ -181,14 +178,24 @@ def evaluate(
                 table[name][region]["all"][f"ause_{metric}"] = spars[name][region][metric]["ause"]
     scale_modes = {name: mode for name, (_, mode) in METHODS.items()}
     scale_modes.update({k: METHODS[FULL][1] for k in table if k not in scale_modes})
-    return EvalResult(table, scale_modes, spars, scored, modes, panels)
+    return EvalResult(
+        table, scale_modes, spars, scored, modes, panels, (cfg.min_depth, cfg.max_gt_depth)
+    )
+
+
+def _gt_range(cfg: EvalConfig) -> dict[str, float | None]:
+    return {"min_depth": cfg.min_depth, "max_gt_depth": cfg.max_gt_depth}
+
+
+def _score(pred, gt, partial, cfg: EvalConfig):
+    return M.score_image(pred, gt, partial, cfg.min_depth, cfg.max_depth, cfg.max_gt_depth)
 
 
 def _add_curves(store: dict, pred, gt, partial, unc, cfg: EvalConfig, seed: int) -> None:
     """AUSE of one image per region and metric; a region with more than cfg.ause_max_pixels
     pixels is scored on a fixed random subset of that many (seeded by the image index)."""
     rng = np.random.default_rng(seed)
-    for region, mask in M.region_masks(gt, partial, cfg.min_depth).items():
+    for region, mask in M.region_masks(gt, partial, **_gt_range(cfg)).items():
         idx = np.flatnonzero(mask)
         if idx.size < cfg.ause_steps:
             continue
@@ -292,6 +299,12 @@ def to_markdown(result: EvalResult, title: str = "LEAD evaluation") -> str:
         f"# {title}",
         "",
         f"{result.n_images} images; metrics averaged per image; SC = scale correction (M: per-image GT median, F: fixed mean scale, P: from the partial depth, none).",
+        "Ground truth scored: "
+        + (
+            f"{result.gt_range[0]:g} to {result.gt_range[1]:g} m."
+            if result.gt_range[1] is not None
+            else f"deeper than {result.gt_range[0]:g} m (no cap)."
+        ),
     ]
     if result.resampling_modes:
         lines.append(f"Resampling modes: {', '.join(result.resampling_modes)}.")

@@ -5,6 +5,8 @@ Shapes: images (B, 3, H, W) in [0, 1]; depths (B, 1, H, W) metres, 0 = invalid i
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -92,18 +94,30 @@ def partial_depth_loss(depth: torch.Tensor, partial: torch.Tensor) -> torch.Tens
 
 
 def pseudo_depth_loss(
-    depth: torch.Tensor, pseudo: torch.Tensor, ssim_weight: float
+    depth: torch.Tensor,
+    pseudo: torch.Tensor,
+    ssim_weight: float,
+    min_depth: float = 0.1,
+    max_depth: float = 100.0,
 ) -> torch.Tensor:
     """Paper Eq. L_pseudo = F(crop(D_pseudo), D_s) with an SSIM-heavy F ("we expect PPG can learn
     the structure of the depth map from D_pseudo instead of the value. Thus in L_pseudo, the
     weight of SSIM term is larger").
 
-    F's SSIM constants assume signals in [0, 1], so both maps are divided by the pseudo depth's
-    per-image maximum (one common factor: structure and relative values are kept).
-    depth, pseudo: (B, 1, h, w) metres.
+    F's SSIM constants assume signals in [0, 1], so both maps are compared as log depth, shifted
+    by the pseudo depth's per-image mean log and divided by log(max_depth / min_depth), around
+    0.5: a scale common to both maps cancels (structure, not value), and a 10 m facade's
+    structure weighs as much as a 300 m hill's. (Dividing depth by its per-image maximum, as we
+    first did, put a street's near half below 0.05 of the range, where SSIM's constants hide its
+    structure.)
+    depth, pseudo: (B, 1, h, w) metres, positive.
     """
-    norm = pseudo.detach().amax(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
-    return appearance_error(depth / norm, pseudo.detach() / norm, ssim_weight).mean()
+    span = math.log(max_depth / min_depth)
+    log_p = torch.log(pseudo.detach().clamp_min(1e-6))
+    shift = log_p.mean(dim=(1, 2, 3), keepdim=True)
+    enc_d = 0.5 + (torch.log(depth.clamp_min(1e-6)) - shift) / span
+    enc_p = 0.5 + (log_p - shift) / span
+    return appearance_error(enc_d, enc_p, ssim_weight).mean()
 
 
 def discriminator_loss(real_logits: torch.Tensor, fake_logits: torch.Tensor) -> torch.Tensor:

@@ -5,7 +5,12 @@ Protocol (reference notes Part B §1.5, Monodepth2 `evaluate_depth.py`; LEAD pap
 - per image: AbsRel, SqRel, RMSE, RMSE log, delta < 1.25, 1.25^2, 1.25^3 over the image's scored
   pixels; the dataset figure is the mean over images that have scored pixels (per image, not per
   pixel, as Monodepth2 does);
-- valid ground truth: finite and > `min_depth` (no 80 m cap: LEAD's scanner sees far beyond);
+- valid ground truth: finite, > `min_depth` and < `max_gt_depth` when one is given. Monodepth2
+  scores KITTI to 80 m, where its LiDAR ground truth ends; LEAD's scanner sees to 2.5 km but the
+  extender is built to reach the partial-depth sensor's range (the Tele-15's rated 500 m, the
+  default of `EvalConfig.max_gt_depth`): beyond it no signal the rig records (LiDAR returns,
+  parallax between frames) tells depth, and a handful of such pixels would make RMSE a measure
+  of guessing (see `EvalConfig`);
 - predictions are clamped to [min_depth, max_depth] after scaling (Monodepth2 clamps to 80 m);
 - range bins on the ground-truth depth: "<80m", ">80m" (LEAD Tab. 2), "all";
 - two regions, stated in every table: "all" (every valid GT pixel) and "outside" (only pixels
@@ -71,9 +76,12 @@ def depth_errors(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     }
 
 
-def valid_gt(gt: np.ndarray, min_depth: float = 1e-3) -> np.ndarray:
-    """(H, W) bool: finite ground truth deeper than min_depth."""
-    return np.isfinite(gt) & (gt > min_depth)
+def valid_gt(
+    gt: np.ndarray, min_depth: float = 1e-3, max_gt_depth: float | None = None
+) -> np.ndarray:
+    """(H, W) bool: finite ground truth deeper than min_depth (and nearer than max_gt_depth)."""
+    valid = np.isfinite(gt) & (gt > min_depth)
+    return valid if max_gt_depth is None else valid & (gt < max_gt_depth)
 
 
 def median_ratio(ref: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> float:
@@ -90,6 +98,7 @@ def scale_factor(
     partial: np.ndarray | None,
     fixed: float | None = None,
     min_depth: float = 1e-3,
+    max_gt_depth: float | None = None,
 ) -> float:
     """The factor that `mode` multiplies the prediction by (see the module docstring).
     "M" needs gt, "P" needs partial, "F" needs `fixed` (see `fixed_scale`). An image with no
@@ -103,7 +112,7 @@ def scale_factor(
     if mode == "M":
         if gt is None:
             raise ModelError("scale mode M needs ground truth")
-        r = median_ratio(gt, pred, valid_gt(gt, min_depth))
+        r = median_ratio(gt, pred, valid_gt(gt, min_depth, max_gt_depth))
     elif mode == "P":
         if partial is None:
             raise ModelError("scale mode P needs the partial depth")
@@ -137,11 +146,14 @@ def input_footprint(partial: np.ndarray) -> np.ndarray:
 
 
 def region_masks(
-    gt: np.ndarray, partial: np.ndarray, min_depth: float = 1e-3
+    gt: np.ndarray,
+    partial: np.ndarray,
+    min_depth: float = 1e-3,
+    max_gt_depth: float | None = None,
 ) -> dict[str, np.ndarray]:
     """{"all": valid GT, "outside": valid GT outside the partial depth's footprint
     (`input_footprint`)}."""
-    valid = valid_gt(gt, min_depth)
+    valid = valid_gt(gt, min_depth, max_gt_depth)
     return {"all": valid, "outside": valid & ~input_footprint(partial)}
 
 
@@ -151,16 +163,18 @@ def score_image(
     partial: np.ndarray,
     min_depth: float = 1e-3,
     max_depth: float = 1000.0,
+    max_gt_depth: float | None = None,
 ) -> dict[str, dict[str, dict[str, float] | None]]:
     """{region: {range bin: metrics or None (no pixel)}} for one already-scaled prediction.
-    The prediction is clamped to [min_depth, max_depth]."""
+    The prediction is clamped to [min_depth, max_depth]; ground truth from max_gt_depth on is
+    not scored."""
     if not (pred.shape == gt.shape == partial.shape):
         raise ModelError(
             f"pred, gt and partial must share a shape, got {pred.shape}, {gt.shape}, {partial.shape}"
         )
     pred = np.clip(pred, min_depth, max_depth)
     out: dict[str, dict[str, dict[str, float] | None]] = {}
-    for region, mask in region_masks(gt, partial, min_depth).items():
+    for region, mask in region_masks(gt, partial, min_depth, max_gt_depth).items():
         out[region] = {}
         for name, (lo, hi) in RANGE_BINS.items():
             m = mask & (gt >= lo) & (gt < hi)

@@ -229,7 +229,8 @@ def generator_losses(
     each stage learns from its input, as at test time. With `loss.gen_part_input_keep` the
     propagation starts from a random crop of the partial depth (`crop_partial_input`) and mixes
     in the teacher's depth for that crop, while L_pseudo's target and s stay those of the whole
-    partial depth.
+    partial depth. `loss.w_gen_part` adds L_part on each stage's depth against the whole partial
+    depth in its crop.
     Returns (loss, logs, pairs): pairs holds, per stage, (RGB, real depth, fake depth detached)
     for the discriminator update.
     """
@@ -248,7 +249,7 @@ def generator_losses(
             teacher_in = models.teacher(rgb_aug, partial_in)[0].float()
     boxes = stage_boxes(partial_in > 0, mc.n_stages)
     prev = crop(partial_in, boxes[0])
-    peg_sum = pse_sum = adv_sum = 0.0
+    peg_sum = pse_sum = adv_sum = part_sum = 0.0
     pairs = []
     for i in range(1, mc.n_stages + 1):
         b = boxes[i]
@@ -264,7 +265,11 @@ def generator_losses(
             ]
         sources = [crop(frames[:, 0], b), crop(frames[:, 2], b)] if automask else None
         peg, _ = min_reprojection(crop(rgb, b), warped, sources, lc.ssim_weight)
-        pse = pseudo_depth_loss(d_i, crop(pseudo, b), lc.pseudo_ssim_weight)
+        pse = pseudo_depth_loss(
+            d_i, crop(pseudo, b), lc.pseudo_ssim_weight, mc.min_depth, mc.max_depth
+        )
+        if lc.w_gen_part > 0:
+            part_sum = part_sum + partial_depth_loss(d_i, crop(partial, b))
         rgb_prev = crop(rgb, boxes[i - 1])
         fake = crop(d_i, relative_boxes(boxes[i - 1], b)) * (prev > 0)
         fr, fd = discriminator_augment(rgb_prev, fake, lc.disc_depth_scale, lc.disc_size_scale)
@@ -273,9 +278,12 @@ def generator_losses(
         pairs.append((rgb_prev, prev, fake.detach()))
         prev = d_i.detach()
     n = mc.n_stages
-    peg, pse, adv = peg_sum / n, pse_sum / n, adv_sum / n
-    total = lc.w_peg * peg + lc.w_pseudo * pse + lc.w_gan * adv
-    logs = _floats({"loss": total, "photo": peg, "pseudo": pse, "adv": adv, "scale": s.mean()})
+    peg, pse, adv, part = peg_sum / n, pse_sum / n, adv_sum / n, part_sum / n
+    total = lc.w_peg * peg + lc.w_pseudo * pse + lc.w_gan * adv + lc.w_gen_part * part
+    logs = {"loss": total, "photo": peg, "pseudo": pse, "adv": adv, "scale": s.mean()}
+    if lc.w_gen_part > 0:
+        logs["partial"] = part
+    logs = _floats(logs)
     return total, logs, pairs
 
 

@@ -70,6 +70,7 @@ def test_train_then_eval(ds, tmp_path, capsys):
     assert table["IP-Basic"]["all"]["all"]["n_images"] == 2
     assert "ause_rmse" in table["STN+PPG+PDC"]["all"]["all"]
     assert (out / "results.md").read_text().count("## Region:") == 2
+    assert "Ground truth scored: 0.001 to 500 m." in (out / "results.md").read_text()
     assert json.loads((out / "results.json").read_text()) == table
     panels = sorted((out / "panels").glob("*.png"))
     assert len(panels) == 2
@@ -82,6 +83,11 @@ def test_train_then_eval(ds, tmp_path, capsys):
     pred = predict(model, s.image, s.partial_depth, s.K)
     assert pred.depth.shape == s.image.shape[:2] and pred.uncertainty.shape == s.image.shape[:2]
     assert np.isfinite(pred.depth).all() and (pred.uncertainty >= 0).all()
+    # The ground-truth cap from the command line: 0 scores all of it; a negative one is refused.
+    assert cli.eval_main([str(run / "model.pt"), str(ds), "--max-gt-depth", "0"]) == 0
+    assert "(no cap)" in capsys.readouterr().out
+    assert cli.eval_main([str(run / "model.pt"), str(ds), "--max-gt-depth", "-5"]) == 2
+    assert "max_gt_depth" in capsys.readouterr().err
     # Resuming a finished run is a no-op that returns the model.
     assert cli.train_main([str(ds), "--out", str(run), "--resume"]) == 0
 

@@ -90,6 +90,18 @@ def test_pseudo_depth_loss_ignores_a_common_scale_and_is_zero_on_equal_maps():
     assert float(pseudo_depth_loss(pseudo, pseudo, 0.95)) < 1e-6
 
 
+def test_pseudo_depth_loss_weighs_near_and_far_structure_alike():
+    # A street: a near half at 10 m and a far half at 300 m; the same +-20 % texture put on
+    # either half costs the same, where max-normalised depth would hide the near one.
+    pseudo = torch.cat([torch.full((1, 1, 8, 8), 10.0), torch.full((1, 1, 8, 8), 300.0)], dim=3)
+    tex = 1 + 0.2 * torch.sign(torch.randn(1, 1, 8, 8, generator=torch.Generator().manual_seed(0)))
+    near, far = pseudo.clone(), pseudo.clone()
+    near[..., :8] *= tex
+    far[..., 8:] *= tex
+    a, b = (float(pseudo_depth_loss(x, pseudo, 0.95, 1.0, 1000.0)) for x in (near, far))
+    assert a > 1e-3 and a == pytest.approx(b, rel=0.05)
+
+
 def test_gan_losses_at_zero_logits():
     z = torch.zeros(4)
     assert float(discriminator_loss(z, z)) == pytest.approx(2 * math.log(2))

@@ -99,6 +99,21 @@ def test_prediction_is_clamped():
     assert s["all"]["all"]["abs_rel"] == pytest.approx(1.0)
 
 
+def test_ground_truth_beyond_the_cap_is_not_scored():
+    gt = np.array([[10.0, 100.0, 900.0]])
+    pred = np.array([[10.0, 120.0, 300.0]])
+    capped = score_image(pred, gt, np.zeros_like(gt), max_gt_depth=500.0)
+    assert capped["all"]["all"]["rmse"] == pytest.approx(math.sqrt(400 / 2))  # 900 m not scored
+    assert capped["all"][">80m"]["abs_rel"] == pytest.approx(0.2)
+    uncapped = score_image(pred, gt, np.zeros_like(gt))
+    assert uncapped["all"]["all"]["rmse"] == pytest.approx(math.sqrt((400 + 600**2) / 3))
+    # the cap is exclusive and applies to M's median too: median(10, 100) / median(10, 120)
+    assert region_masks(gt, np.zeros_like(gt), max_gt_depth=100.0)["all"].tolist() == [
+        [True, False, False]
+    ]
+    assert scale_factor("M", pred, gt, None, max_gt_depth=500.0) == pytest.approx(55 / 65)
+
+
 def test_ause_zero_when_uncertainty_orders_like_the_error():
     rng = np.random.default_rng(0)
     gt = rng.uniform(5, 50, 200)

@@ -82,7 +82,8 @@ def test_generator_loss_falls_when_overfitting_one_batch():
     models.teacher.eval()
     models.pose.eval()
     models.generator.load_state_dict(models.teacher.state_dict())
-    g_opt = torch.optim.Adam(models.generator.parameters(), lr=2e-3)
+    # 1e-3: at 2e-3 Adam overshoots the log-depth pseudo loss after ~10 steps on one batch.
+    g_opt = torch.optim.Adam(models.generator.parameters(), lr=1e-3)
     d_opt = torch.optim.Adam(models.discs.parameters(), lr=1e-4)
     losses = []
     for _ in range(20):
@@ -100,7 +101,7 @@ def test_generator_loss_falls_when_overfitting_one_batch():
 
 def test_generator_input_crop_changes_the_propagation_not_the_pseudo_target():
     torch.manual_seed(0)
-    plain_cfg = micro_config(model={"dropout": 0.0})
+    plain_cfg = micro_config(model={"dropout": 0.0}, loss={"gen_part_input_keep": None})
     crop_cfg = micro_config(model={"dropout": 0.0}, loss={"gen_part_input_keep": (0.3, 0.3)})
     same_cfg = micro_config(model={"dropout": 0.0}, loss={"gen_part_input_keep": (1.0, 1.0)})
     models, batch = LeadModels(plain_cfg), _batch(plain_cfg)
@@ -115,6 +116,27 @@ def test_generator_input_crop_changes_the_propagation_not_the_pseudo_target():
     # Stage 1's real sample is the partial depth in box 0, now the cropped input's smaller box.
     assert crop_pairs[0][1].shape[-1] < pairs[0][1].shape[-1]
     assert cropped["pseudo"] != pytest.approx(plain["pseudo"])
+
+
+def test_generator_partial_loss_scores_the_measurements_hidden_from_its_input():
+    torch.manual_seed(0)
+    off = micro_config(
+        model={"dropout": 0.0}, loss={"gen_part_input_keep": (0.3, 0.3), "w_gen_part": 0.0}
+    )
+    on = micro_config(
+        model={"dropout": 0.0}, loss={"gen_part_input_keep": (0.3, 0.3), "w_gen_part": 2.0}
+    )
+    models, batch = LeadModels(off), _batch(off)
+    models.eval()
+    torch.manual_seed(1)
+    base, logs_off, _ = generator_losses(models, batch, off)
+    torch.manual_seed(1)  # the same input crop and discriminator augmentation
+    total, logs_on, _ = generator_losses(models, batch, on)
+    assert "partial" not in logs_off and logs_on["partial"] > 0
+    assert float(total) == pytest.approx(float(base) + 2.0 * logs_on["partial"], rel=1e-4)
+    models.generator.zero_grad()
+    total.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in models.generator.parameters())
 
 
 def test_train_writes_checkpoints_that_load_with_weights_only(tmp_path):
