@@ -150,6 +150,7 @@ class EvalConfig(_Strict):
     ause_max_pixels: int = Field(200_000, ge=100)  # per image and region (a fixed random subset)
     max_samples: int | None = Field(None, ge=1)
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    seed: int = 0  # the generator's dropout samples: image i draws from seed * 1000003 + i
 
 
 # The output range of every preset: the Tele-15's returns in the simulated streets reach 500 m and

@@ -80,7 +80,13 @@ def evaluate(
 ) -> EvalResult:
     """Score `model` (a `model.inference.LoadedModel`) on every sample of `source` with ground
     truth. Writes panels for the first cfg.n_panels samples into out_dir/panels when out_dir."""
+    import torch
+
     from model.inference import predict_network, to_network
+
+    # The generator's dropout samples (STN+PPG, PDC, the uncertainty) are drawn from a stream
+    # seeded per image, so a table is reproducible and does not depend on the images before it.
+    rng_devices = [model.device] if model.device.type == "cuda" else []
 
     n = len(source) if cfg.max_samples is None else min(len(source), cfg.max_samples)
     scores: dict[str, list] = {k: [] for k in METHODS}
@@ -102,7 +108,9 @@ def evaluate(
         if partial.shape != size:
             partial = resize_sparse_depth(partial, *size)
         rgb, part = to_network(model, s.image, s.partial_depth)
-        outs = predict_network(model, rgb, part, ("stn", "mean", "pdc"))
+        with torch.random.fork_rng(devices=rng_devices):
+            torch.manual_seed(cfg.seed * 1_000_003 + i)
+            outs = predict_network(model, rgb, part, ("stn", "mean", "pdc"))
         up = {k: _resize_to(d[0, 0].float().cpu().numpy(), size) for k, (d, _) in outs.items()}
         unc = {
             k: _resize_to(u[0, 0].float().cpu().numpy(), size)

@@ -72,6 +72,9 @@ def test_train_then_eval(ds, tmp_path, capsys):
     assert (out / "results.md").read_text().count("## Region:") == 2
     assert "Ground truth scored: 0.001 to 500 m." in (out / "results.md").read_text()
     assert json.loads((out / "results.json").read_text()) == table
+    # The dropout samples are seeded per image: the same table again, to the last digit.
+    assert cli.eval_main([str(run / "model.pt"), str(ds), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == table
     panels = sorted((out / "panels").glob("*.png"))
     assert len(panels) == 2
     import cv2
