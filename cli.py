@@ -881,7 +881,7 @@ def _eval(args: argparse.Namespace) -> int:
 
     overrides = dict(_load_config_file(args.config)) if args.config else {}
     if args.max_gt_depth is not None:
-        overrides["max_gt_depth"] = None if args.max_gt_depth == 0 else args.max_gt_depth
+        overrides["max_gt_depth"] = args.max_gt_depth  # 0: no cap (EvalConfig)
     cfg = eval_config(overrides)
     model = load_checkpoint(args.checkpoint, device=cfg.device)
     source = open_split(args.dataset, cfg.split)

@@ -62,7 +62,7 @@ class EvalResult:
     n_images: int
     resampling_modes: list[str]
     panels: list[Path]
-    gt_range: tuple[float, float | None] = (1e-3, None)  # metres, the scored ground truth
+    gt_range: tuple[float, float | None]  # metres, the scored ground truth (None: no cap)
 
 
 def _resize_to(x: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -86,7 +86,8 @@ def evaluate(
 
     # The generator's dropout samples (STN+PPG, PDC, the uncertainty) are drawn from a stream
     # seeded per image, so a table is reproducible and does not depend on the images before it.
-    rng_devices = [model.device] if model.device.type == "cuda" else []
+    # torch.manual_seed reseeds every CUDA device, so all of them are forked and restored.
+    rng_devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
 
     n = len(source) if cfg.max_samples is None else min(len(source), cfg.max_samples)
     scores: dict[str, list] = {k: [] for k in METHODS}
@@ -148,6 +149,7 @@ def evaluate(
                     scaled[FULL],
                     gt,
                     unc["pdc"],
+                    M.valid_gt(gt, cfg.min_depth, cfg.max_gt_depth),
                 )
             )
         scored += 1
@@ -226,16 +228,22 @@ def _colour(
 
 
 def panel_image(
-    image: np.ndarray, partial: np.ndarray, pred: np.ndarray, gt: np.ndarray, unc: np.ndarray
+    image: np.ndarray,
+    partial: np.ndarray,
+    pred: np.ndarray,
+    gt: np.ndarray,
+    unc: np.ndarray,
+    valid: np.ndarray | None = None,
 ) -> np.ndarray:
     """The paper's figure layout in one row: image, partial depth, prediction, error map (AbsRel
-    on valid GT, 0 to 0.5), uncertainty. Depths share one inverse-depth colour scale."""
+    on the scored GT `valid`, default every valid GT pixel; 0 to 0.5), uncertainty. Depths
+    share one inverse-depth colour scale."""
     size = gt.shape
     img = cv2.cvtColor(
         cv2.resize(image, (size[1], size[0])) if image.shape[:2] != size else image,
         cv2.COLOR_RGB2BGR,
     )
-    valid = M.valid_gt(gt)
+    valid = M.valid_gt(gt) if valid is None else valid
     hi_d = float(np.percentile(gt[valid], 95)) if valid.any() else float(pred.max())
     inv = lambda d: 1.0 / np.maximum(d, 1e-3)  # noqa: E731 - near = bright, as in the paper's figures
     lo_i, hi_i = 1.0 / max(hi_d, 1e-3), float(np.percentile(inv(pred), 99))
@@ -262,8 +270,8 @@ def panel_image(
     return np.concatenate(out, axis=1)
 
 
-def write_panel(path: Path, image, partial, pred, gt, unc) -> Path:
-    ok, buf = cv2.imencode(".png", panel_image(image, partial, pred, gt, unc))
+def write_panel(path: Path, image, partial, pred, gt, unc, valid=None) -> Path:
+    ok, buf = cv2.imencode(".png", panel_image(image, partial, pred, gt, unc, valid))
     if not ok:
         raise ModelError(f"could not encode the panel for {path}")
     atomic_write(path, buf.tobytes())
@@ -354,10 +362,24 @@ def _fmt(v) -> str:
 
 
 def write_outputs(result: EvalResult, out_dir: Path) -> list[Path]:
-    """results.md, results.json (the table) and sparsification.json into out_dir."""
+    """results.md, results.json (the table), sparsification.json and scored.json (what was
+    scored: images, ground-truth range, scale modes) into out_dir."""
     out_dir = Path(out_dir)
-    paths = [out_dir / "results.md", out_dir / "results.json", out_dir / "sparsification.json"]
+    paths = [
+        out_dir / "results.md",
+        out_dir / "results.json",
+        out_dir / "sparsification.json",
+        out_dir / "scored.json",
+    ]
+    scored = {
+        "n_images": result.n_images,
+        "gt_min_depth_m": result.gt_range[0],
+        "gt_max_depth_m": result.gt_range[1],
+        "scale_modes": result.scale_modes,
+        "resampling_modes": result.resampling_modes,
+    }
     atomic_write(paths[0], to_markdown(result).encode())
     atomic_write(paths[1], (json.dumps(table_json(result), indent=2) + "\n").encode())
     atomic_write(paths[2], (json.dumps(_clean(result.sparsification), indent=2) + "\n").encode())
+    atomic_write(paths[3], (json.dumps(scored, indent=2) + "\n").encode())
     return paths

@@ -97,8 +97,9 @@ def pseudo_depth_loss(
     depth: torch.Tensor,
     pseudo: torch.Tensor,
     ssim_weight: float,
-    min_depth: float = 0.1,
-    max_depth: float = 100.0,
+    *,
+    min_depth: float,
+    max_depth: float,
 ) -> torch.Tensor:
     """Paper Eq. L_pseudo = F(crop(D_pseudo), D_s) with an SSIM-heavy F ("we expect PPG can learn
     the structure of the depth map from D_pseudo instead of the value. Thus in L_pseudo, the

@@ -266,7 +266,11 @@ def generator_losses(
         sources = [crop(frames[:, 0], b), crop(frames[:, 2], b)] if automask else None
         peg, _ = min_reprojection(crop(rgb, b), warped, sources, lc.ssim_weight)
         pse = pseudo_depth_loss(
-            d_i, crop(pseudo, b), lc.pseudo_ssim_weight, mc.min_depth, mc.max_depth
+            d_i,
+            crop(pseudo, b),
+            lc.pseudo_ssim_weight,
+            min_depth=mc.min_depth,
+            max_depth=mc.max_depth,
         )
         if lc.w_gen_part > 0:
             part_sum = part_sum + partial_depth_loss(d_i, crop(partial, b))

@@ -89,6 +89,22 @@ def test_train_then_eval(ds, tmp_path, capsys):
     # The ground-truth cap from the command line: 0 scores all of it; a negative one is refused.
     assert cli.eval_main([str(run / "model.pt"), str(ds), "--max-gt-depth", "0"]) == 0
     assert "(no cap)" in capsys.readouterr().out
+    # A cap inside the scene's depths reaches every scored path: the rows, the M and F scales'
+    # medians and the AUSE curves.
+    gts = [DatasetReader(ds, "test").sample(i).gt for i in range(2)]
+    cap = float(np.median(np.concatenate([g[np.isfinite(g) & (g > 0)] for g in gts])))
+    assert (
+        cli.eval_main([str(run / "model.pt"), str(ds), "--json", "--max-gt-depth", str(cap)]) == 0
+    )
+    capped = json.loads(capsys.readouterr().out)
+    for name in ("STN+PPG+PDC", "IP-Basic", "Teacher-M", "Teacher-F"):
+        assert capped[name]["all"]["all"]["rmse"] != table[name]["all"]["all"]["rmse"], name
+    assert (
+        capped["STN+PPG+PDC"]["all"]["all"]["ause_rmse"]
+        != table["STN+PPG+PDC"]["all"]["all"]["ause_rmse"]
+    )
+    scored = json.loads((out / "scored.json").read_text())
+    assert scored["gt_max_depth_m"] == 500.0 and scored["n_images"] == 2
     assert cli.eval_main([str(run / "model.pt"), str(ds), "--max-gt-depth", "-5"]) == 2
     assert "max_gt_depth" in capsys.readouterr().err
     # Resuming a finished run is a no-op that returns the model.

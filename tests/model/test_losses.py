@@ -85,9 +85,12 @@ def test_smoothness_zero_for_constant_depth_and_edge_aware():
 def test_pseudo_depth_loss_ignores_a_common_scale_and_is_zero_on_equal_maps():
     torch.manual_seed(0)
     pred, pseudo = 5 + torch.rand(1, 1, 8, 8) * 20, 5 + torch.rand(1, 1, 8, 8) * 20
-    a = pseudo_depth_loss(pred, pseudo, 0.95)
-    assert float(pseudo_depth_loss(3 * pred, 3 * pseudo, 0.95)) == pytest.approx(float(a), rel=1e-5)
-    assert float(pseudo_depth_loss(pseudo, pseudo, 0.95)) < 1e-6
+    kw = {"min_depth": 1.0, "max_depth": 1000.0}
+    a = pseudo_depth_loss(pred, pseudo, 0.95, **kw)
+    assert float(pseudo_depth_loss(3 * pred, 3 * pseudo, 0.95, **kw)) == pytest.approx(
+        float(a), rel=1e-5
+    )
+    assert float(pseudo_depth_loss(pseudo, pseudo, 0.95, **kw)) < 1e-6
 
 
 def test_pseudo_depth_loss_weighs_near_and_far_structure_alike():
@@ -98,7 +101,8 @@ def test_pseudo_depth_loss_weighs_near_and_far_structure_alike():
     near, far = pseudo.clone(), pseudo.clone()
     near[..., :8] *= tex
     far[..., 8:] *= tex
-    a, b = (float(pseudo_depth_loss(x, pseudo, 0.95, 1.0, 1000.0)) for x in (near, far))
+    kw = {"min_depth": 1.0, "max_depth": 1000.0}
+    a, b = (float(pseudo_depth_loss(x, pseudo, 0.95, **kw)) for x in (near, far))
     assert a > 1e-3 and a == pytest.approx(b, rel=0.05)
 
 
