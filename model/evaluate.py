@@ -149,7 +149,7 @@ def evaluate(
                     scaled[FULL],
                     gt,
                     unc["pdc"],
-                    M.valid_gt(gt, cfg.min_depth, cfg.max_gt_depth),
+                    M.valid_gt(gt, **_gt_range(cfg)),
                 )
             )
         scored += 1
