@@ -742,7 +742,8 @@ def _load_config_file(path, error: type[Exception] | None = None) -> dict:
 
 
 def train_main(argv: Sequence[str] | None = None) -> int:
-    """lead-train DS --out RUN [--config FILE] [--preset tiny|cpu|paper] [--resume] [--dump-config]"""
+    """lead-train DS --out RUN [--config FILE] [--preset tiny|cpu|paper] [--resume]
+    [--from-teacher CHECKPOINT] [--dump-config]"""
     parser = _parser(
         "lead-train",
         "Train the LEAD extender on a dataset folder: the self-supervised teacher (STN), then\n"
@@ -760,6 +761,12 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument(
         "--resume", action="store_true", help="continue RUN from its latest checkpoint"
+    )
+    parser.add_argument(
+        "--from-teacher",
+        metavar="CHECKPOINT",
+        help="skip the teacher phase: take the teacher and pose network of an earlier run's "
+        "model.pt (only generator-phase settings may differ from that run's)",
     )
     parser.add_argument(
         "--dump-config", action="store_true", help="print the resolved config as YAML and exit"
@@ -795,12 +802,21 @@ def _train(args: argparse.Namespace) -> int:
     if not args.dataset or not args.out:
         raise ModelError("lead-train needs a dataset folder and --out RUN (or --dump-config)")
     from model.data import open_split
-    from model.train import train
+    from model.train import load_teacher, train
 
+    if args.from_teacher:
+        load_teacher(args.from_teacher, cfg)  # refused settings fail before any work starts
     source = open_split(args.dataset, cfg.data.split)
     update, stop = _train_progress(cfg.optim.teacher_steps + cfg.optim.generator_steps)
     try:
-        path = train(cfg, source, args.out, resume=args.resume, callback=update)
+        path = train(
+            cfg,
+            source,
+            args.out,
+            resume=args.resume,
+            callback=update,
+            teacher_from=args.from_teacher,
+        )
     finally:
         stop()
     print(f"lead-train: {path}")

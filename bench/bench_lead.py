@@ -15,7 +15,8 @@ train a preset, evaluate, and judge the issue's criteria.
    of the held-out seeds only (by each record's source capture), so no frame of a test street is
    trained on (the held-out streets' drive frames are built but unused).
 3. Training with `model.train.train` (resumed when the run folder holds checkpoints), timed
-   (wall and this process's CPU time).
+   (wall and this process's CPU time). --from-teacher RUN/model.pt trains only the generator
+   phase, on an earlier run's teacher (`lead-train --from-teacher`): for tuning the generator.
 4. `model.evaluate.evaluate` on the held-out test frames, ground truth scored to 500 m (lead-eval's
    default `EvalConfig.max_gt_depth`, the Tele-15's rated range; the table with no cap follows
    for information, unless --no-uncapped): the tables (region outside the
@@ -182,6 +183,12 @@ def main() -> int:
     ap.add_argument("--config-json", default=None, help="config overrides as one JSON object")
     ap.add_argument("--no-build", action="store_true", help="use the dataset folder as it is")
     ap.add_argument("--eval-only", action="store_true", help="score the run's model.pt as it is")
+    ap.add_argument(
+        "--from-teacher",
+        type=Path,
+        default=None,
+        help="train only the generator phase, on this earlier run's teacher (its model.pt)",
+    )
     ap.add_argument("--max-test", type=int, default=None, help="score at most this many frames")
     ap.add_argument("--no-uncapped", action="store_true", help="skip the table with no GT cap")
     args = ap.parse_args()
@@ -263,7 +270,7 @@ def main() -> int:
             flush=True,
         )
         w0, c0 = time.perf_counter(), time.process_time()
-        train(cfg, train_src, run, resume=resume, callback=tick)
+        train(cfg, train_src, run, resume=resume, callback=tick, teacher_from=args.from_teacher)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         (run / "bench_time.json").write_text(json.dumps({"wall_s": wall, "cpu_s": cpu}) + "\n")
     elif (run / "bench_time.json").exists():
@@ -294,6 +301,9 @@ def main() -> int:
             f"\ntrain time: {wall / 60:.1f} min wall, {cpu / 60:.1f} min CPU "
             f"({cfg.threads or torch.get_num_threads()} threads; load average now {load:.2f})"
         )
+        if (run / "teacher.json").exists():
+            src = json.loads((run / "teacher.json").read_text())["source"]
+            print(f"  (the generator phase only: the teacher came from {src})")
     t, f = result.table[TEACHER_P]["outside"]["all"], result.table[FULL]["outside"]["all"]
     print(f"peer: MonoDepth2-P RMSE {t['rmse']:.3f} m; full model / MonoDepth2-P = "
           f"{f['rmse'] / t['rmse']:.3f}")  # fmt: skip

@@ -8,6 +8,14 @@ killed run resumes exactly where its last checkpoint left off; the batches depen
 alone (`model.data.StepBatches`). The end writes `out_dir/model.pt` (weights + config) for
 `lead-eval` and `model.inference.load_checkpoint`. Checkpoints load with weights_only=True.
 
+`teacher_from` starts a run at the generator phase with the teacher and pose network of an
+earlier run (`load_teacher`), so generator settings can be tuned without training the teacher
+again (on the `cpu` preset the teacher phase is about half of a run). Only the generator phase's
+settings (`GENERATOR_PHASE_KEYS`) may differ from the earlier run's, so the new run's
+config.json still states how its teacher was trained; RUN/teacher.json records where it came
+from. Its generator phase sees the same batches as a full run's but draws its own dropout,
+crops and augmentation.
+
 Devices: CPU by default (`device: auto` takes CUDA when present, with bf16/fp16 autocast when
 `amp`). Several GPUs: launch with `torchrun --nproc_per_node N`; each process reads RANK,
 WORLD_SIZE and LOCAL_RANK, takes its share of every step's items, and gradients are averaged
@@ -60,6 +68,36 @@ from model.ppg import (
 from model.stn import DepthNet
 
 CHECKPOINT_FORMAT = 1
+
+# The settings that only the generator phase reads (and the run's machinery): a run started from
+# an earlier run's teacher (`train(teacher_from=...)`) may change these and nothing else.
+GENERATOR_PHASE_KEYS = frozenset(
+    {
+        "device",
+        "amp",
+        "threads",
+        "checkpoint_every",
+        "keep_checkpoints",
+        "log_every",
+        "data.num_workers",
+        "model.dropout",
+        "model.n_stages",
+        "model.n_samples",
+        "model.pdc_lambda",
+        "model.mix_support",
+        "model.disc_width",
+        "loss.gen_part_input_keep",
+        "loss.w_peg",
+        "loss.w_pseudo",
+        "loss.w_gen_part",
+        "loss.pseudo_ssim_weight",
+        "loss.w_gan",
+        "loss.disc_depth_scale",
+        "loss.disc_size_scale",
+        "optim.disc_lr",
+        "optim.generator_steps",
+    }
+)
 
 
 class LeadModels(nn.Module):
@@ -388,6 +426,55 @@ def load_state(path: Path, device: torch.device | str = "cpu") -> dict:
     return state
 
 
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def load_teacher(
+    path: Path | str, cfg: TrainConfig, device: torch.device | str = "cpu"
+) -> tuple[dict, dict, int]:
+    """The teacher and pose network weights of a finished teacher phase, for a run with `cfg`.
+
+    path: an earlier run's model.pt or a training checkpoint at or after its teacher phase.
+    Returns (teacher state dict, pose state dict, the checkpoint's step). Raises ModelError when
+    the checkpoint's teacher phase is unfinished, or when its config differs from `cfg` in
+    anything but `GENERATOR_PHASE_KEYS` (the keys are named).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"{path}: no such checkpoint (expected an earlier run's model.pt)")
+    state = load_state(path, device)
+    try:
+        src = TrainConfig.model_validate(state.get("config"))
+    except ValueError as err:
+        raise ModelError(f"{path}: its config is not valid ({err})") from None
+    ours, theirs = _flat(cfg.model_dump(mode="json")), _flat(src.model_dump(mode="json"))
+    differ = sorted(k for k in ours if k not in GENERATOR_PHASE_KEYS and ours[k] != theirs.get(k))
+    if differ:
+        shown = ", ".join(f"{k} ({theirs.get(k)!r} there, {ours[k]!r} here)" for k in differ[:4])
+        more = f" and {len(differ) - 4} more" if len(differ) > 4 else ""
+        raise ModelError(
+            f"{path}: its teacher was trained with other settings: {shown}{more}; only the "
+            "generator phase's settings may change"
+        )
+    step, t_steps = int(state.get("step", -1)), src.optim.teacher_steps
+    if step < t_steps:
+        raise ModelError(f"{path}: its teacher phase is unfinished (step {step} of {t_steps})")
+    models = state["models"]
+    if state.get("kind") == "model":
+        teacher, pose = models["teacher"], models["pose"]
+    else:
+        teacher = {k[len("teacher.") :]: v for k, v in models.items() if k.startswith("teacher.")}
+        pose = {k[len("pose.") :]: v for k, v in models.items() if k.startswith("pose.")}
+    return teacher, pose, step
+
+
 def _rng_state(device: torch.device) -> dict:
     state = {"torch": torch.get_rng_state()}
     if device.type == "cuda":
@@ -432,6 +519,7 @@ def train(
     resume: bool = False,
     callback: Callable[[Progress], None] | None = None,
     stop_after: int | None = None,
+    teacher_from: Path | str | None = None,
 ) -> Path:
     """Train the teacher, then the generator; returns the path of `out_dir/model.pt`.
 
@@ -439,6 +527,9 @@ def train(
     without it, an out_dir that already holds checkpoints is an error (nothing is overwritten).
     stop_after: end after this global step (checkpointing it), as if killed; for tests and
     staged runs. Returns the last checkpoint's path then.
+    teacher_from: start at the generator phase with this checkpoint's teacher and pose network
+    (`load_teacher`); a resumed run continues from its checkpoints instead (or, killed before its
+    first one, from the teacher its teacher.json names).
     """
     out_dir = Path(out_dir)
     dist = setup_distributed(cfg.device)
@@ -467,8 +558,22 @@ def train(
         opts.load_state_dict(state["optimisers"])
         _set_rng_state(state["rng"], dist.device)
         start = int(state["step"])
+    recorded = out_dir / "teacher.json"
+    if teacher_from is None and resume and latest is None and recorded.is_file():
+        # Killed before its first checkpoint: start again from the same teacher.
+        teacher_from = json.loads(recorded.read_text())["source"]
+    provenance = None
+    if teacher_from is not None and latest is None:
+        teacher, pose, src_step = load_teacher(teacher_from, cfg, dist.device)
+        models.teacher.load_state_dict(teacher)
+        models.pose.load_state_dict(pose)
+        start = T_steps
+        provenance = {"source": str(Path(teacher_from).resolve()), "step": src_step}
     if dist.rank == 0:
         checkpoint_dir(out_dir).mkdir(parents=True, exist_ok=True)
+        if provenance is not None:
+            text = json.dumps(provenance, indent=2) + "\n"
+            atomic_write(recorded, text.encode())
         atomic_write(
             out_dir / "config.json",
             (json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n").encode(),

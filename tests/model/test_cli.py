@@ -45,6 +45,14 @@ def test_dump_config_is_strict_yaml(capsys, tmp_path):
     assert "n_stage" in capsys.readouterr().err
 
 
+def test_train_from_a_missing_teacher_is_a_one_line_error(ds, tmp_path, capsys):
+    cfg = _micro_yaml(tmp_path / "micro.yaml")
+    argv = [str(ds), "--out", str(tmp_path / "run"), "--config", str(cfg)]
+    assert cli.train_main([*argv, "--from-teacher", str(tmp_path / "none.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "none.pt: no such checkpoint" in err and len(err.splitlines()) == 1
+
+
 def test_train_then_eval(ds, tmp_path, capsys):
     run = tmp_path / "run"
     cfg = _micro_yaml(tmp_path / "micro.yaml")

@@ -3,6 +3,7 @@ and a run killed after a checkpoint resumes to exactly the uninterrupted result.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -22,6 +23,7 @@ from model.train import (
     generator_losses,
     latest_checkpoint,
     load_state,
+    load_teacher,
     teacher_losses,
     train,
 )
@@ -179,6 +181,78 @@ def test_stop_and_resume_in_process_equals_one_run(tmp_path):
             tmp_path / "two",
             resume=True,
         )
+
+
+def _same(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(v, b[k]) for k, v in a.items())
+
+
+def test_a_run_from_an_earlier_teacher_trains_only_the_generator(tmp_path):
+    src_cfg = micro_config(teacher_steps=2, generator_steps=2)
+    src = train(src_cfg, SynthSource([0], frames=2), tmp_path / "src")
+    # Generator-phase settings may change (here its loss weights, length and dropout).
+    cfg = micro_config(
+        teacher_steps=2, generator_steps=3, model={"dropout": 0.1}, loss={"w_gan": 0.2}
+    )
+    seen = []
+    out = train(
+        cfg, SynthSource([0], frames=2), tmp_path / "gen", callback=seen.append, teacher_from=src
+    )
+    assert [(p.phase, p.step) for p in seen] == [("generator", k) for k in (3, 4, 5)]
+    a, b = torch.load(src, weights_only=True), torch.load(out, weights_only=True)
+    assert _same(a["models"]["teacher"], b["models"]["teacher"])
+    assert _same(a["models"]["pose"], b["models"]["pose"])
+    assert not _same(b["models"]["generator"], b["models"]["teacher"])  # it was trained
+    assert b["config"] == cfg.model_dump(mode="json")
+    record = json.loads((tmp_path / "gen" / "teacher.json").read_text())
+    assert record == {"source": str(src.resolve()), "step": 4}
+
+
+def test_generator_phase_keys_are_config_keys_the_teacher_phase_does_not_read():
+    from model.config import TrainConfig
+    from model.train import GENERATOR_PHASE_KEYS, _flat
+
+    keys = set(_flat(TrainConfig().model_dump(mode="json")))
+    assert GENERATOR_PHASE_KEYS <= keys, GENERATOR_PHASE_KEYS - keys
+    teacher_phase = {"seed", "optim.lr", "optim.teacher_steps", "loss.w_part", "model.scales"}
+    assert not GENERATOR_PHASE_KEYS & teacher_phase
+
+
+def test_a_teacher_from_a_training_checkpoint_at_the_end_of_its_phase(tmp_path):
+    cfg = micro_config(teacher_steps=2, generator_steps=2)
+    full = train(cfg, SynthSource([0], frames=2), tmp_path / "full")
+    cut = train(cfg, SynthSource([0], frames=2), tmp_path / "cut", stop_after=2)
+    teacher, pose, step = load_teacher(cut, cfg)
+    ref = torch.load(full, weights_only=True)["models"]
+    assert step == 2 and _same(teacher, ref["teacher"]) and _same(pose, ref["pose"])
+
+
+def test_a_teacher_from_other_settings_or_an_unfinished_phase_is_refused(tmp_path):
+    cfg = micro_config(teacher_steps=3, generator_steps=1)
+    cut = train(cfg, SynthSource([0], frames=2), tmp_path / "cut", stop_after=2)
+    with pytest.raises(ModelError, match=r"teacher phase is unfinished \(step 2 of 3\)"):
+        load_teacher(cut, cfg)
+    other = micro_config(teacher_steps=3, generator_steps=1, loss={"w_part": 2.0})
+    with pytest.raises(ModelError, match=r"loss\.w_part \(1\.0 there, 2\.0 here\)"):
+        load_teacher(cut, other)
+    with pytest.raises(ModelError, match="no such checkpoint"):
+        load_teacher(tmp_path / "none.pt", cfg)
+    with pytest.raises(ModelError, match="teacher phase is unfinished"):  # nothing is written
+        train(cfg, SynthSource([0], frames=2), tmp_path / "refused", teacher_from=cut)
+    assert not (tmp_path / "refused" / "teacher.json").exists()
+
+
+def test_a_run_from_a_teacher_killed_before_its_first_checkpoint_restarts_from_it(tmp_path):
+    cfg = micro_config(teacher_steps=2, generator_steps=2)
+    src = train(cfg, SynthSource([0], frames=2), tmp_path / "src")
+    run = tmp_path / "gen"
+    run.mkdir()
+    (run / "teacher.json").write_text(json.dumps({"source": str(src), "step": 4}))
+    seen = []
+    out = train(cfg, SynthSource([0], frames=2), run, resume=True, callback=seen.append)
+    assert [p.step for p in seen] == [3, 4]
+    a, b = torch.load(src, weights_only=True), torch.load(out, weights_only=True)
+    assert _same(a["models"]["teacher"], b["models"]["teacher"])
 
 
 def _assert_same_weights(a: Path, b: Path) -> None:
