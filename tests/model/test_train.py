@@ -213,7 +213,7 @@ def test_generator_phase_keys_are_config_keys_the_teacher_phase_does_not_read():
     from model.train import GENERATOR_PHASE_KEYS, _flat
 
     keys = set(_flat(TrainConfig().model_dump(mode="json")))
-    assert GENERATOR_PHASE_KEYS <= keys, GENERATOR_PHASE_KEYS - keys
+    assert keys >= GENERATOR_PHASE_KEYS, GENERATOR_PHASE_KEYS - keys
     teacher_phase = {"seed", "optim.lr", "optim.teacher_steps", "loss.w_part", "model.scales"}
     assert not GENERATOR_PHASE_KEYS & teacher_phase
 
