@@ -56,7 +56,8 @@ def _raise_interrupt(signum, frame) -> None:
 
 
 def _fail(parser: argparse.ArgumentParser, message: str) -> int:
-    print(f"{parser.prog}: error: {message}", file=sys.stderr)
+    # One line whatever the message (pydantic's validation errors span several).
+    print(f"{parser.prog}: error: {' '.join(message.split())}", file=sys.stderr)
     return EXIT_BAD_INPUT
 
 

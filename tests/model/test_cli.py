@@ -53,6 +53,21 @@ def test_train_from_a_missing_teacher_is_a_one_line_error(ds, tmp_path, capsys):
     assert "none.pt: no such checkpoint" in err and len(err.splitlines()) == 1
 
 
+def test_train_from_a_teacher_of_an_unknown_config_is_one_line(ds, tmp_path, capsys):
+    import torch
+
+    from model.train import CHECKPOINT_FORMAT
+
+    old = tmp_path / "old.pt"
+    cfg = {"model": {"no_such_key": 1.0}}
+    torch.save({"format": CHECKPOINT_FORMAT, "kind": "model", "config": cfg, "models": {}}, old)
+    argv = [str(ds), "--out", str(tmp_path / "run"), "--from-teacher", str(old)]
+    assert cli.train_main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "old.pt: its config is not valid" in err and "no_such_key" in err
+    assert len(err.splitlines()) == 1
+
+
 def test_train_then_eval(ds, tmp_path, capsys):
     run = tmp_path / "run"
     cfg = _micro_yaml(tmp_path / "micro.yaml")
