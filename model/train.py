@@ -466,12 +466,15 @@ def load_teacher(
     step, t_steps = int(state.get("step", -1)), src.optim.teacher_steps
     if step < t_steps:
         raise ModelError(f"{path}: its teacher phase is unfinished (step {step} of {t_steps})")
-    models = state["models"]
+    models = state.get("models")
+    models = models if isinstance(models, dict) else {}
     if state.get("kind") == "model":
-        teacher, pose = models["teacher"], models["pose"]
+        teacher, pose = models.get("teacher"), models.get("pose")
     else:
         teacher = {k[len("teacher.") :]: v for k, v in models.items() if k.startswith("teacher.")}
         pose = {k[len("pose.") :]: v for k, v in models.items() if k.startswith("pose.")}
+    if not teacher or not pose:
+        raise ModelError(f"{path}: holds no teacher and pose network weights")
     return teacher, pose, step
 
 
@@ -565,8 +568,12 @@ def train(
     provenance = None
     if teacher_from is not None and latest is None:
         teacher, pose, src_step = load_teacher(teacher_from, cfg, dist.device)
-        models.teacher.load_state_dict(teacher)
-        models.pose.load_state_dict(pose)
+        try:
+            models.teacher.load_state_dict(teacher)
+            models.pose.load_state_dict(pose)
+        except RuntimeError as err:  # the same config, so only a damaged file gets here
+            msg = " ".join(str(err).split())[:300]
+            raise ModelError(f"{teacher_from}: its weights do not fit the config ({msg})") from None
         start = T_steps
         provenance = {"source": str(Path(teacher_from).resolve()), "step": src_step}
     if dist.rank == 0:

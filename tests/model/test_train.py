@@ -237,6 +237,11 @@ def test_a_teacher_from_other_settings_or_an_unfinished_phase_is_refused(tmp_pat
         load_teacher(cut, other)
     with pytest.raises(ModelError, match="no such checkpoint"):
         load_teacher(tmp_path / "none.pt", cfg)
+    empty = torch.load(cut, weights_only=True)
+    empty.update(step=3, models={})
+    torch.save(empty, tmp_path / "empty.pt")
+    with pytest.raises(ModelError, match="holds no teacher and pose network weights"):
+        load_teacher(tmp_path / "empty.pt", cfg)
     with pytest.raises(ModelError, match="teacher phase is unfinished"):  # nothing is written
         train(cfg, SynthSource([0], frames=2), tmp_path / "refused", teacher_from=cut)
     assert not (tmp_path / "refused" / "teacher.json").exists()
