@@ -803,10 +803,8 @@ def _train(args: argparse.Namespace) -> int:
     if not args.dataset or not args.out:
         raise ModelError("lead-train needs a dataset folder and --out RUN (or --dump-config)")
     from model.data import open_split
-    from model.train import load_teacher, train
+    from model.train import train
 
-    if args.from_teacher:
-        load_teacher(args.from_teacher, cfg)  # refused settings fail before any work starts
     source = open_split(args.dataset, cfg.data.split)
     update, stop = _train_progress(cfg.optim.teacher_steps + cfg.optim.generator_steps)
     try:
@@ -846,13 +844,20 @@ def _train_progress(total: int):
         console=Console(stderr=True),
     )
     task = bar.add_task("train", total=total, phase="", losses="")
-    bar.start()
+    started = []
 
     def update(p) -> None:
+        if not started:  # drawn from the first step on, so set-up errors print on a clean line
+            bar.start()
+            started.append(True)
         losses = " ".join(f"{k} {v:.4g}" for k, v in p.losses.items())
         bar.update(task, completed=p.step, phase=p.phase, losses=losses)
 
-    return update, bar.stop
+    def stop() -> None:
+        if started:
+            bar.stop()
+
+    return update, stop
 
 
 def eval_main(argv: Sequence[str] | None = None) -> int:

@@ -135,15 +135,16 @@ class EvalConfig(_Strict):
     split: str = "test"
     min_depth: float = Field(1e-3, gt=0)  # valid GT and the prediction clamp, metres
     max_depth: float = Field(1000.0, gt=0)  # prediction clamp (the GT cap is max_gt_depth)
-    # Ground truth from this depth on is not scored (None or 0: all of it). Monodepth2 scores KITTI to
-    # 80 m, where its LiDAR ground truth ends. LEAD's scanner sees to 2.5 km, while the extender
-    # is meant to reach the range of the partial-depth sensor, whose returns are its only metric
-    # signal: the Tele-15 is rated to 500 m ("effective range 3 to 200 m", paper §4.1), and the
-    # paper's ground truth reached 400 m (a commented-out line of its source). Beyond that, nothing the rig records tells depth (no
-    # return, and less than a pixel of parallax between frames), so every method guesses: on
-    # the simulated benchmark's held-out streets the 0.8 % of the pixels outside the input that
-    # lie beyond 500 m (hills and towers to 1.4 km) carry ~85 % of every method's squared error.
-    # bench_lead.py reports the table with no cap too.
+    # Ground truth from this depth on is not scored (None or 0: all of it). Monodepth2 scores
+    # KITTI to 80 m, where its LiDAR ground truth ends. LEAD's scanner sees to 2.5 km, while the
+    # extender is meant to reach the range of the partial-depth sensor, whose returns are its
+    # only metric signal: the Tele-15 is rated to 500 m ("effective range 3 to 200 m", paper
+    # §4.1), and the paper's ground truth reached 400 m (a commented-out line of its source).
+    # Beyond that, nothing the rig records tells depth (no return, and less than a pixel of
+    # parallax between frames), so every method guesses: on the simulated benchmark's held-out
+    # streets the 0.8 % of the pixels outside the input that lie beyond 500 m (hills and towers
+    # to 1.4 km) carry ~85 % of every method's squared error. bench_lead.py reports the table
+    # with no cap too.
     max_gt_depth: float | None = Field(500.0, ge=0)
     n_panels: int = Field(4, ge=0)
     ause_steps: int = Field(20, ge=2)
@@ -183,9 +184,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "data": {"height": 64, "width": 96, "batch_size": 4},
         # The teacher input crop (LossConfig.part_input_keep): on the simulated benchmark's
         # held-out streets (tiny preset, 150 + 60 steps, no ground-truth cap) it cut the RMSE
-        # outside the input by
-        # 17 % (67.8 -> 56.5 m for the teacher with P scaling) and raised delta1 outside from
-        # 0.25 to 0.33 for STN+PPG+PDC. Off in "paper" (not in the paper).
+        # outside the input by 17 % (67.8 -> 56.5 m for the teacher with P scaling) and raised
+        # delta1 outside from 0.25 to 0.33 for STN+PPG+PDC. Off in "paper" (not in the paper).
         # The generator's partial-depth loss on measurements hidden from its input
         # (LossConfig.w_gen_part, gen_part_input_keep) with the log-depth pseudo loss, and 200
         # generator steps instead of 60: on the same held-out streets (ground truth to 500 m)
