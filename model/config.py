@@ -45,6 +45,9 @@ class ModelConfig(_Strict):
     )  # PDC samples per stage (§3.4: "we run the generator for 5 times")
     pdc_lambda: float = Field(1.0, ge=0)  # PDC weight of the partial depth (Eq. 4; not stated)
     mix_support: Literal["overlap", "crop"] = "overlap"  # median support in Eq. (1), see model.ppg
+    # Each stage's depth keeps the measured depth where the partial depth has a return, before it
+    # is passed on (not in the paper; see model.ppg.keep_measured). Training and test alike.
+    keep_measured: bool = False
     disc_width: int = Field(32, ge=1)
 
     @model_validator(mode="after")
@@ -180,6 +183,13 @@ PRESETS: dict[str, dict[str, Any]] = {
             "pose_width": 16,
             **_RANGE,
             "dropout": 0.2,
+            # Each stage passes on the measured depth (ModelConfig.keep_measured): on the
+            # simulated benchmark (`cpu` preset, training seeds 0 and 1; ground truth to 500 m)
+            # the full model's RMSE outside the input went from 0.81x / 0.94x MonoDepth2-P to
+            # 0.80x / 0.87x, and over all valid ground truth from 18.56 / 18.54 m to
+            # 15.12 / 14.18 m (STN: 20.18 / 17.49 m); delta1 outside fell on seed 0 (0.571 ->
+            # 0.540; MonoDepth2-P 0.519). Off in "paper" (not in the paper).
+            "keep_measured": True,
         },
         "data": {"height": 64, "width": 96, "batch_size": 4},
         # The teacher input crop (LossConfig.part_input_keep): on the simulated benchmark's
@@ -213,6 +223,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "decoder_channels": (8, 16, 32, 64, 128),
             "pose_width": 16,
             **_RANGE,
+            "keep_measured": True,  # see "tiny"
         },
         "data": {"height": 96, "width": 160, "batch_size": 6},
         "loss": {  # see "tiny"

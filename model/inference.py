@@ -141,6 +141,7 @@ def predict_network(
             m.pdc_lambda,
             c,
             m.mix_support,
+            m.keep_measured,
         )
         out[c] = (p.depth, p.uncertainty)
     return out

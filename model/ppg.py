@@ -150,6 +150,24 @@ def teacher_scale(teacher_depth: torch.Tensor, partial: torch.Tensor) -> torch.T
     return torch.where(torch.isfinite(s), s, torch.ones_like(s))
 
 
+def keep_measured(depth: torch.Tensor, partial: torch.Tensor) -> torch.Tensor:
+    """depth, partial: (B, 1, h, w) metres, 0 = no measurement -> depth with the measured
+    pixels replaced by their measurement.
+
+    Not in the paper, whose Eq. (4) only pulls each stage's choice towards the partial depth.
+    The generator cannot copy its input: on the simulated benchmark's held-out streets (`cpu`
+    preset) its stage-1 output differs from the measured depth it is given by more than 38 %
+    (|log ratio| > 0.32) at a tenth of the measured pixels, the far returns down the street
+    that carry most of the RMSE, and no loss on those pixels taught it better. A LiDAR extender
+    has no reason to replace a return by a guess; keeping the returns at every stage also hands
+    the next stage exact depth to propagate from. It applies to both generator compositions
+    (the sample mean and Eq. 4), so the ablation compares them on equal terms; with it, Eq. 4's
+    pull towards the partial depth is moot and what it adds over the mean is only its pull
+    towards the previous stage.
+    """
+    return torch.where(partial > 0, partial, depth)
+
+
 class Discriminator(nn.Module):
     """PatchGAN-style critic on an RGB-D crop: (B, 3, h, w) RGB in [0, 1] + (B, 1, h, w) depth,
     metres -> (B,) logits (the mean of the patch logits, so any crop size works)."""
@@ -231,13 +249,15 @@ def propagate(
     lam: float = 1.0,
     composition: str = "pdc",
     mix_support: str = "overlap",
+    keep: bool = False,
 ) -> Propagation:
     """Propagate the partial depth over the image (paper §3.3-3.4).
 
     rgb: (B, 3, H, W) in [0, 1]; partial: (B, 1, H, W) metres, 0 = none; teacher_depth: the
     teacher's (B, 1, H, W) full-resolution depth (D_blur). Stage i crops D_i^b from the teacher,
     mixes it with D_{i-1} by Eq. (1), samples the generator n_samples times on (RGB crop, D_i^m)
-    and composes the samples into D_i; D_0 is the partial depth in box 0.
+    and composes the samples into D_i; D_0 is the partial depth in box 0. With `keep`, each
+    generator stage's D_i keeps the measured depth (`keep_measured`).
     """
     if composition not in COMPOSITIONS:
         raise ValueError(f"composition must be one of {COMPOSITIONS}, got {composition!r}")
@@ -262,5 +282,7 @@ def propagate(
                 prev = samples.mean(dim=0)
             else:
                 prev = pdc_select(samples, prev_pad, crop(partial, boxes[i]), lam)
+            if keep:
+                prev = keep_measured(prev, crop(partial, boxes[i]))
         stages.append(prev)
     return Propagation(depth=prev, uncertainty=unc, stages=stages, boxes=boxes)

@@ -57,6 +57,7 @@ from model.ppg import (
     Discriminator,
     crop,
     discriminator_augment,
+    keep_measured,
     median_ratio_mix,
     offsets,
     pad_into,
@@ -85,6 +86,7 @@ GENERATOR_PHASE_KEYS = frozenset(
         "model.n_samples",
         "model.pdc_lambda",
         "model.mix_support",
+        "model.keep_measured",
         "model.disc_width",
         "loss.gen_part_input_keep",
         "loss.w_peg",
@@ -268,7 +270,9 @@ def generator_losses(
     propagation starts from a random crop of the partial depth (`crop_partial_input`) and mixes
     in the teacher's depth for that crop, while L_pseudo's target and s stay those of the whole
     partial depth. `loss.w_gen_part` adds L_part on each stage's depth against the whole partial
-    depth in its crop.
+    depth in its crop. With `model.keep_measured` the depth passed to the next stage keeps the
+    measurements of the propagation's input, as at test time (the losses score the generator's
+    own output).
     Returns (loss, logs, pairs): pairs holds, per stage, (RGB, real depth, fake depth detached)
     for the discriminator update.
     """
@@ -319,6 +323,9 @@ def generator_losses(
         peg_sum, pse_sum, adv_sum = peg_sum + peg, pse_sum + pse, adv_sum + adv
         pairs.append((rgb_prev, prev, fake.detach()))
         prev = d_i.detach()
+        if mc.keep_measured:
+            # The measurements the propagation started from (partial_in), as at test time.
+            prev = keep_measured(prev, crop(partial_in, b))
     n = mc.n_stages
     peg, pse, adv, part = peg_sum / n, pse_sum / n, adv_sum / n, part_sum / n
     total = lc.w_peg * peg + lc.w_pseudo * pse + lc.w_gan * adv + lc.w_gen_part * part

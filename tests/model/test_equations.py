@@ -14,6 +14,7 @@ from model.pdc import pdc_select, uncertainty
 from model.ppg import (
     crop,
     discriminator_augment,
+    keep_measured,
     masked_median,
     median_ratio_mix,
     pad_into,
@@ -175,3 +176,29 @@ def test_pdc_propagation_shapes_per_stage():
     assert float(p.uncertainty.min()) >= 0 and float(p.uncertainty.max()) > 0
     for stage, box in zip(p.stages, p.boxes[1:]):
         assert stage.shape[-2:] == tuple(box[0, 2:].tolist())
+
+
+def test_keep_measured_replaces_only_the_measured_pixels():
+    depth = _t([[7, 7, 7], [7, 7, 7]])
+    partial = _t([[0, 12.5, 0], [3, 0, 0]])
+    assert torch.equal(keep_measured(depth, partial), _t([[7, 12.5, 7], [3, 7, 7]]))
+
+
+@pytest.mark.parametrize("composition", ["mean", "pdc"])
+def test_propagation_keeps_the_measurements_at_every_stage(composition):
+    torch.manual_seed(0)
+    gen = DepthNet(
+        width=8, stem_channels=4, decoder_channels=(4, 4, 8, 8, 16), max_depth=100.0, dropout=0.3
+    ).eval()
+    partial = torch.zeros(1, 1, 64, 96)
+    partial[..., 24:40:3, 36:60:2] = 20.0 + 30 * torch.rand(1, 1, 6, 12)
+    args = (gen, torch.rand(1, 3, 64, 96), partial, torch.full((1, 1, 64, 96), 10.0))
+    kept = propagate(*args, n_stages=3, n_samples=3, composition=composition, keep=True)
+    torch.manual_seed(1)
+    free = propagate(*args, n_stages=3, n_samples=3, composition=composition)
+    on = partial > 0
+    assert torch.equal(kept.depth[on], partial[on])
+    assert not torch.allclose(free.depth[on], partial[on], rtol=1e-3)
+    for stage, box in zip(kept.stages, kept.boxes[1:]):
+        part_i = crop(partial, box)
+        assert torch.equal(stage[part_i > 0], part_i[part_i > 0])

@@ -16,6 +16,7 @@ import torch
 
 from model.data import FrameDataset, StepBatches, make_loader
 from model.errors import ModelError
+from model.ppg import crop, stage_boxes
 from model.train import (
     LeadModels,
     crop_partial_input,
@@ -118,6 +119,31 @@ def test_generator_input_crop_changes_the_propagation_not_the_pseudo_target():
     # Stage 1's real sample is the partial depth in box 0, now the cropped input's smaller box.
     assert crop_pairs[0][1].shape[-1] < pairs[0][1].shape[-1]
     assert cropped["pseudo"] != pytest.approx(plain["pseudo"])
+
+
+def test_generator_stages_pass_on_the_measured_depth_with_keep_measured():
+    torch.manual_seed(0)
+    cfgs = {
+        keep: micro_config(
+            model={"dropout": 0.0, "keep_measured": keep}, loss={"gen_part_input_keep": None}
+        )
+        for keep in (False, True)
+    }
+    models, batch = LeadModels(cfgs[True]), _batch(cfgs[True])
+    models.eval()
+    boxes = stage_boxes(batch.partial > 0, cfgs[True].model.n_stages)
+    real = {}
+    with torch.no_grad():
+        for keep, cfg in cfgs.items():
+            _, _, pairs = generator_losses(models, batch, cfg)
+            # pairs[1][1]: the depth stage 1 passed on to stage 2 (the discriminator's real).
+            real[keep] = (pairs[1][1], crop(batch.partial, boxes[1]))
+    kept, part = real[True]
+    on = part > 0
+    assert on.any() and torch.equal(kept[on], part[on])
+    free, _ = real[False]
+    assert not torch.allclose(free[on], part[on], rtol=1e-3)
+    assert torch.equal(kept[~on], free[~on])  # only the measured pixels change
 
 
 def test_generator_partial_loss_scores_the_measurements_hidden_from_its_input():
