@@ -186,8 +186,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             # Each stage passes on the measured depth (ModelConfig.keep_measured): on the
             # simulated benchmark (`cpu` preset, training seeds 0 and 1; ground truth to 500 m)
             # the full model's RMSE outside the input went from 0.81x / 0.94x MonoDepth2-P to
-            # 0.80x / 0.87x, and over all valid ground truth from 18.56 / 18.54 m to
-            # 15.12 / 14.18 m (STN: 20.18 / 17.49 m); delta1 outside fell on seed 0 (0.571 ->
+            # 0.80x / 0.89x, and over all valid ground truth from 18.56 / 18.54 m to
+            # 15.12 / 14.50 m (STN: 20.18 / 17.49 m); delta1 outside fell on seed 0 (0.571 ->
             # 0.540; MonoDepth2-P 0.519). Off in "paper" (not in the paper).
             "keep_measured": True,
         },
