@@ -844,12 +844,13 @@ def _train_progress(total: int):
         console=Console(stderr=True),
     )
     task = bar.add_task("train", total=total, phase="", losses="")
-    started = []
+    started = False
 
     def update(p) -> None:
+        nonlocal started
         if not started:  # drawn from the first step on, so set-up errors print on a clean line
             bar.start()
-            started.append(True)
+            started = True
         losses = " ".join(f"{k} {v:.4g}" for k, v in p.losses.items())
         bar.update(task, completed=p.step, phase=p.phase, losses=losses)
 

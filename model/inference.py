@@ -136,12 +136,12 @@ def predict_network(
             rgb,
             partial,
             teacher,
-            m.n_stages,
-            m.n_samples,
-            m.pdc_lambda,
-            c,
-            m.mix_support,
-            m.keep_measured,
+            n_stages=m.n_stages,
+            n_samples=m.n_samples,
+            lam=m.pdc_lambda,
+            composition=c,
+            mix_support=m.mix_support,
+            keep=m.keep_measured,
         )
         out[c] = (p.depth, p.uncertainty)
     return out

@@ -272,7 +272,7 @@ def propagate(
         if composition == "stn":
             prev = mixed
         else:
-            rgb_i = crop(rgb, boxes[i])
+            rgb_i, part_i = crop(rgb, boxes[i]), crop(partial, boxes[i])
             b = rgb_i.shape[0]
             # One batched call draws n_samples independent dropout masks per image.
             out = generator(rgb_i.repeat(n_samples, 1, 1, 1), mixed.repeat(n_samples, 1, 1, 1))[0]
@@ -281,8 +281,8 @@ def propagate(
             if composition == "mean":
                 prev = samples.mean(dim=0)
             else:
-                prev = pdc_select(samples, prev_pad, crop(partial, boxes[i]), lam)
+                prev = pdc_select(samples, prev_pad, part_i, lam)
             if keep:
-                prev = keep_measured(prev, crop(partial, boxes[i]))
+                prev = keep_measured(prev, part_i)
         stages.append(prev)
     return Propagation(depth=prev, uncertainty=unc, stages=stages, boxes=boxes)
