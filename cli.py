@@ -878,7 +878,8 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
         help="print the table as JSON {method: {region: {range: {metric: value}}}}",
     )
     parser.add_argument(
-        "--out", help="write results.md, results.json, sparsification.json and panels/ here"
+        "--out",
+        help="write results.md, results.json, sparsification.json, comparisons.json and panels/ here",
     )
     parser.add_argument(
         "--config", help="YAML file of evaluation settings (split, depth clamp, panels, ...)"

@@ -25,7 +25,9 @@ train a preset, evaluate, and judge the issue's criteria.
    and delta < 1.25 and its RMSE is >= 10 % below MonoDepth2-P's; over all valid ground truth
    (the region of the paper's ablation, Tab. 5) the ablation order STN < STN+PPG < STN+PPG+PDC
    holds (RMSE falls and delta < 1.25 rises row by row). The ablation outside the input is
-   printed too, as information.
+   printed too, as information, and so are the paired per-image differences of each ablation
+   step and of the full model against each baseline, with 95 % intervals that resample whole
+   TLS stations (`model.metrics.paired_difference`): a station's frames are near-duplicates.
 The peer figure is MonoDepth2-P (the teacher with P scaling) from the same run, as a ratio.
 Exit status 0 when every criterion passes, 1 otherwise.
 """
@@ -121,6 +123,20 @@ def print_table(table: dict, region: str, title: str) -> None:
         v = table[name][region]["all"]
         cells = " ".join(f"{v[k]:8.3f}" for k in SHOWN)
         print(f"  {name:<14} {sc.get(name, 'P'):<4} {v['n_images']:>4} {cells}")
+
+
+def print_comparisons(comparisons: dict) -> None:
+    """The paired differences of `model.evaluate.COMPARISONS` (b - a, range bin all) with their
+    95 % intervals from resampling whole stations: how far each order is from a toss-up."""
+    print("\npaired differences b - a (range all; 95 % interval resampling whole stations):")
+    for pair, regions in comparisons.items():
+        for region, per in regions.items():
+            r, d = per["rmse"], per["a1"]
+            print(
+                f"  {pair:<28} {region:<8} RMSE {r['diff']:+7.3f} [{r['ci_low']:+7.3f}, "
+                f"{r['ci_high']:+7.3f}]  d<1.25 {d['diff']:+.4f} [{d['ci_low']:+.4f}, "
+                f"{d['ci_high']:+.4f}]  ({r['n_images']} images, {r['n_groups']} stations)"
+            )
 
 
 def _ablation(table: dict, region: str) -> list[tuple[str, bool, str]]:
@@ -314,6 +330,7 @@ def main() -> int:
     print("reported, not required:")
     for name, ok, detail in ablation_outside(result.table):
         print(f"  {'holds' if ok else 'fails'} {name:<50} {detail}")
+    print_comparisons(result.comparisons)
     ok = all(c[1] for c in checks)
     print(f"\nbench_lead: {'PASS' if ok else 'FAIL'}")
     return 0 if ok else 1

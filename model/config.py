@@ -155,6 +155,8 @@ class EvalConfig(_Strict):
     max_samples: int | None = Field(None, ge=1)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     seed: int = Field(0, ge=0, le=2**32)  # dropout samples: image i draws from seed * 1000003 + i
+    # Resamples of the paired comparisons' cluster bootstrap (`model.metrics.paired_difference`).
+    n_bootstrap: int = Field(2000, ge=100)
 
     @field_validator("max_gt_depth")
     @classmethod

@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -47,6 +47,17 @@ METHODS: dict[str, tuple[str, str]] = {
 UNCERTAIN = ("STN+PPG", "STN+PPG+PDC")  # rows with an uncertainty map (the samples' std)
 AUSE_METRICS = ("rmse", "abs_rel", "a1")
 FULL = "STN+PPG+PDC"
+# (a, b) pairs scored image by image as b - a (`model.metrics.paired_difference`): each step of
+# the ablation (Tab. 5) and the full model against each baseline. Differences of a few
+# centimetres between rows are common on small test sets; the interval says whether the order
+# would survive another draw of the test views.
+COMPARISONS = (
+    ("STN", "STN+PPG"),
+    ("STN+PPG", "STN+PPG+PDC"),
+    ("MonoDepth2-P", "STN+PPG+PDC"),
+    ("IP-Basic", "STN+PPG+PDC"),
+)
+COMPARED_METRICS = ("rmse", "a1", "abs_rel")
 
 
 @dataclass(frozen=True)
@@ -54,7 +65,8 @@ class EvalResult:
     """table: {method: {region: {range bin: {metric: value, "n_images": k}}}}, where bin "all" of
     the uncertain rows also holds "ause_<metric>"; scale_modes: {method: SC};
     sparsification: {method: {region: {metric: {"fractions", "curve", "oracle", "ause"}}}} (mean
-    curves over images); panels: written PNG paths."""
+    curves over images); panels: written PNG paths; comparisons: {"b vs a": {region: {metric:
+    `paired_difference`}}} over range bin "all", for the pairs of `COMPARISONS`."""
 
     table: dict
     scale_modes: dict[str, str]
@@ -63,6 +75,7 @@ class EvalResult:
     resampling_modes: list[str]
     panels: list[Path]
     gt_range: tuple[float, float | None]  # metres, the scored ground truth (None: no cap)
+    comparisons: dict = field(default_factory=dict)
 
 
 def _resize_to(x: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -98,6 +111,7 @@ def evaluate(
     m_factors: list[float] = []
     by_mode: dict[str, list] = {}
     panels: list[Path] = []
+    groups: list[str] = []  # per scored image: its run of near-duplicate frames
     scored = 0
     for i in range(n):
         s = source.sample(i)
@@ -152,6 +166,8 @@ def evaluate(
                     M.valid_gt(gt, **_gt_range(cfg)),
                 )
             )
+        src = s.record.source
+        groups.append(f"{src.capture}/{src.station or ''}")
         scored += 1
         if progress is not None:
             progress(i + 1, n)
@@ -188,8 +204,27 @@ def evaluate(
                 table[name][region]["all"][f"ause_{metric}"] = spars[name][region][metric]["ause"]
     scale_modes = {name: mode for name, (_, mode) in METHODS.items()}
     scale_modes.update({k: METHODS[FULL][1] for k in table if k not in scale_modes})
+    comparisons = {
+        f"{b} vs {a}": {
+            region: {
+                metric: M.paired_difference(
+                    scores[a], scores[b], groups, region, "all", metric, cfg.n_bootstrap, cfg.seed
+                )
+                for metric in COMPARED_METRICS
+            }
+            for region in M.REGIONS
+        }
+        for a, b in COMPARISONS
+    }
     return EvalResult(
-        table, scale_modes, spars, scored, modes, panels, (cfg.min_depth, cfg.max_gt_depth)
+        table,
+        scale_modes,
+        spars,
+        scored,
+        modes,
+        panels,
+        (cfg.min_depth, cfg.max_gt_depth),
+        comparisons,
     )
 
 
@@ -352,7 +387,40 @@ def to_markdown(result: EvalResult, title: str = "LEAD evaluation") -> str:
                 + " | ".join(_fmt(per.get(m, {}).get("ause")) for m in AUSE_METRICS)
                 + " |"
             )
+    if result.comparisons:
+        lines += [
+            "",
+            "## Paired differences (range all; 95 % interval of a bootstrap over stations/drives)",
+            "",
+            "Each cell is b - a averaged over the images both score, then the interval from "
+            "resampling whole groups of near-duplicate frames (a TLS station, a KITTI drive); an "
+            "interval that holds 0 means the order of the two rows is within what another draw "
+            "of test views could reverse. Negative is better for errors, positive for δ.",
+            "",
+            "| b vs a | Region | Images | Groups | "
+            + " | ".join(f"Δ {METRIC_HEADERS[m]}" for m in COMPARED_METRICS)
+            + " |",
+            "|---|---|---|---|" + "---|" * len(COMPARED_METRICS),
+        ]
+        for pair, regions in result.comparisons.items():
+            for region, per in regions.items():
+                first = per[COMPARED_METRICS[0]]
+                lines.append(
+                    f"| {pair} | {region} | {first['n_images']} | {first['n_groups']} | "
+                    + " | ".join(_fmt_diff(per[m]) for m in COMPARED_METRICS)
+                    + " |"
+                )
     return "\n".join(lines) + "\n"
+
+
+def _fmt_diff(d: dict) -> str:
+    """'+0.064 [+0.014, +0.116]'; the interval is left out where there is none."""
+    v, lo, hi = d["diff"], d["ci_low"], d["ci_high"]
+    if v is None or not math.isfinite(v):
+        return "-"
+    if lo is None or hi is None or not (math.isfinite(lo) and math.isfinite(hi)):
+        return f"{v:+.3f}"
+    return f"{v:+.3f} [{lo:+.3f}, {hi:+.3f}]"
 
 
 def _fmt(v) -> str:
@@ -362,14 +430,16 @@ def _fmt(v) -> str:
 
 
 def write_outputs(result: EvalResult, out_dir: Path) -> list[Path]:
-    """results.md, results.json (the table), sparsification.json and scored.json (what was
-    scored: images, ground-truth range, scale modes) into out_dir."""
+    """results.md, results.json (the table), sparsification.json, comparisons.json (the paired
+    differences) and scored.json (what was scored: images, ground-truth range, scale modes) into
+    out_dir."""
     out_dir = Path(out_dir)
     paths = [
         out_dir / "results.md",
         out_dir / "results.json",
         out_dir / "sparsification.json",
         out_dir / "scored.json",
+        out_dir / "comparisons.json",
     ]
     scored = {
         "n_images": result.n_images,
@@ -382,4 +452,5 @@ def write_outputs(result: EvalResult, out_dir: Path) -> list[Path]:
     atomic_write(paths[1], (json.dumps(table_json(result), indent=2) + "\n").encode())
     atomic_write(paths[2], (json.dumps(_clean(result.sparsification), indent=2) + "\n").encode())
     atomic_write(paths[3], (json.dumps(scored, indent=2) + "\n").encode())
+    atomic_write(paths[4], (json.dumps(_clean(result.comparisons), indent=2) + "\n").encode())
     return paths

@@ -264,3 +264,52 @@ def ause(
         "curve": curve,
         "oracle": oracle,
     }
+
+
+def paired_difference(
+    a: list[dict[str, dict[str, dict[str, float] | None]]],
+    b: list[dict[str, dict[str, dict[str, float] | None]]],
+    groups: list[str],
+    region: str,
+    range_bin: str,
+    metric: str,
+    n_boot: int = 2000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict[str, float]:
+    """Method b minus method a on the same images, with a cluster-bootstrap interval.
+
+    a, b: `score_image` results of two methods, one per image, in the same order; groups: one
+    key per image naming the run of near-duplicate frames it belongs to (a TLS station, a KITTI
+    drive). Returns {"diff", "ci_low", "ci_high", "n_images", "n_groups"}: diff is the mean over
+    the images both score of b's metric minus a's (negative: b better for errors, worse for the
+    deltas); the interval is the percentile bootstrap at `level` that resamples whole groups
+    with replacement. A station's frames differ by a few centimetres of vehicle sway, so
+    resampling single frames would count one view many times and give an interval far too
+    narrow; the group is the unit that carries independent information. NaN interval with
+    fewer than two groups (nothing to resample).
+    """
+    if not (len(a) == len(b) == len(groups)):
+        raise ModelError(
+            f"a, b and groups must be as long, got {len(a)}, {len(b)}, {len(groups)} entries"
+        )
+    if metric not in METRICS:
+        raise ModelError(f"metric must be one of {METRICS}, got {metric!r}")
+    keep = [
+        i
+        for i in range(len(a))
+        if a[i][region][range_bin] is not None and b[i][region][range_bin] is not None
+    ]
+    nan = {"diff": math.nan, "ci_low": math.nan, "ci_high": math.nan}
+    if not keep:
+        return {**nan, "n_images": 0, "n_groups": 0}
+    d = np.array([b[i][region][range_bin][metric] - a[i][region][range_bin][metric] for i in keep])
+    _, g = np.unique([groups[i] for i in keep], return_inverse=True)
+    sums, counts = np.bincount(g, weights=d), np.bincount(g).astype(np.float64)
+    out = {"diff": float(d.mean()), "n_images": len(keep), "n_groups": int(sums.size)}
+    if sums.size < 2:
+        return {**out, "ci_low": math.nan, "ci_high": math.nan}
+    pick = np.random.default_rng(seed).integers(0, sums.size, size=(n_boot, sums.size))
+    boot = sums[pick].sum(axis=1) / counts[pick].sum(axis=1)
+    lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
+    return {**out, "ci_low": float(lo), "ci_high": float(hi)}

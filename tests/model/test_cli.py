@@ -126,6 +126,20 @@ def test_train_then_eval(ds, tmp_path, capsys):
         capped["STN+PPG+PDC"]["all"]["all"]["ause_rmse"]
         != table["STN+PPG+PDC"]["all"]["all"]["ause_rmse"]
     )
+    # The paired comparisons: each step of the ablation scored image by image; on the same
+    # images the mean difference is the difference of the table's means.
+    comp = json.loads((out / "comparisons.json").read_text())
+    assert set(comp) == {
+        "STN+PPG vs STN",
+        "STN+PPG+PDC vs STN+PPG",
+        "STN+PPG+PDC vs MonoDepth2-P",
+        "STN+PPG+PDC vs IP-Basic",
+    }
+    step = comp["STN+PPG+PDC vs STN+PPG"]["all"]["rmse"]
+    assert step["n_images"] == 2 and step["n_groups"] >= 1
+    want = table["STN+PPG+PDC"]["all"]["all"]["rmse"] - table["STN+PPG"]["all"]["all"]["rmse"]
+    assert step["diff"] == pytest.approx(want)
+    assert "## Paired differences" in (out / "results.md").read_text()
     scored = json.loads((out / "scored.json").read_text())
     assert scored["gt_max_depth_m"] == 500.0 and scored["n_images"] == 2
     assert cli.eval_main([str(run / "model.pt"), str(ds), "--max-gt-depth", "-5"]) == 2

@@ -14,6 +14,7 @@ from model.metrics import (
     depth_errors,
     fixed_scale,
     input_footprint,
+    paired_difference,
     region_masks,
     scale_factor,
     score_image,
@@ -154,3 +155,39 @@ def test_sparsification_matches_the_metric_on_the_kept_pixels(metric):
         keep = order[round(k / 10 * 97) :]
         v = depth_errors(pred[keep], gt[keep])[metric]
         assert curve[k] == pytest.approx(1 - v if metric in ("a1", "a2", "a3") else v)
+
+
+def _abs_rel_image(rel: float) -> dict:
+    """One scored image whose AbsRel is `rel` (gt 10 m, prediction 10 (1 + rel) m)."""
+    return score_image(np.array([[10.0 * (1 + rel)]]), np.array([[10.0]]), np.zeros((1, 1)))
+
+
+def test_paired_difference_resamples_whole_groups():
+    # Station "x": b is 0.1 worse than a on all ten frames; station "y": 0.1 better on all ten.
+    a = [_abs_rel_image(0.2)] * 20
+    b = [_abs_rel_image(0.3)] * 10 + [_abs_rel_image(0.1)] * 10
+    groups = ["x"] * 10 + ["y"] * 10
+    d = paired_difference(a, b, groups, "all", "all", "abs_rel", n_boot=4000, seed=1)
+    assert d["diff"] == pytest.approx(0.0, abs=1e-12)
+    assert (d["n_images"], d["n_groups"]) == (20, 2)
+    # Two groups resampled: means -0.1 (y twice, p = 1/4), 0 or +0.1; the 95 % interval spans
+    # both, where resampling the twenty frames one by one would give about +-0.045.
+    assert d["ci_low"] == pytest.approx(-0.1) and d["ci_high"] == pytest.approx(0.1)
+
+
+def test_paired_difference_consistent_groups_and_degenerate_cases():
+    a = [_abs_rel_image(0.2)] * 6
+    b = [_abs_rel_image(0.1)] * 6
+    d = paired_difference(a, b, list("xxyyzz"), "all", "all", "abs_rel")
+    assert d["diff"] == pytest.approx(-0.1)
+    assert d["ci_low"] == pytest.approx(-0.1) and d["ci_high"] == pytest.approx(-0.1)
+    # One group: nothing to resample, so no interval (not a zero-width one).
+    one = paired_difference(a, b, ["x"] * 6, "all", "all", "abs_rel")
+    assert one["diff"] == pytest.approx(-0.1) and math.isnan(one["ci_low"])
+    # Images a bin has no pixel in are left out of the pairing.
+    none = paired_difference(a, b, list("xxyyzz"), "all", ">80m", "abs_rel")
+    assert none["n_images"] == 0 and math.isnan(none["diff"])
+    with pytest.raises(ModelError, match="as long"):
+        paired_difference(a, b[:5], list("xxyyzz"), "all", "all", "abs_rel")
+    with pytest.raises(ModelError, match="metric must be one of"):
+        paired_difference(a, b, list("xxyyzz"), "all", "all", "mae")

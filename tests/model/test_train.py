@@ -161,7 +161,7 @@ def test_generator_partial_loss_scores_the_measurements_hidden_from_its_input():
     torch.manual_seed(1)  # the same input crop and discriminator augmentation
     total, logs_on, _ = generator_losses(models, batch, on)
     assert "partial" not in logs_off and logs_on["partial"] > 0
-    assert float(total) == pytest.approx(float(base) + 2.0 * logs_on["partial"], rel=1e-4)
+    assert total.item() == pytest.approx(base.item() + 2.0 * logs_on["partial"], rel=1e-4)
     models.generator.zero_grad()
     total.backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in models.generator.parameters())
