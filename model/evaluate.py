@@ -395,7 +395,8 @@ def to_markdown(result: EvalResult, title: str = "LEAD evaluation") -> str:
             "Each cell is b - a averaged over the images both score, then the interval from "
             "resampling whole groups of near-duplicate frames (a TLS station, a KITTI drive); an "
             "interval that holds 0 means the order of the two rows is within what another draw "
-            "of test views could reverse. Negative is better for errors, positive for δ.",
+            "of test views could reverse. No interval with fewer than 5 groups. Negative is "
+            "better for errors, positive for δ.",
             "",
             "| b vs a | Region | Images | Groups | "
             + " | ".join(f"Δ {METRIC_HEADERS[m]}" for m in COMPARED_METRICS)

@@ -276,6 +276,7 @@ def paired_difference(
     n_boot: int = 2000,
     seed: int = 0,
     level: float = 0.95,
+    min_groups: int = 5,
 ) -> dict[str, float]:
     """Method b minus method a on the same images, with a cluster-bootstrap interval.
 
@@ -286,8 +287,9 @@ def paired_difference(
     deltas); the interval is the percentile bootstrap at `level` that resamples whole groups
     with replacement. A station's frames differ by a few centimetres of vehicle sway, so
     resampling single frames would count one view many times and give an interval far too
-    narrow; the group is the unit that carries independent information. NaN interval with
-    fewer than two groups (nothing to resample).
+    narrow; the group is the unit that carries independent information. With few groups the
+    percentile interval is itself too narrow (with two it is just the span of their means), so
+    below `min_groups` groups the interval is NaN rather than a figure that looks like one.
     """
     if not (len(a) == len(b) == len(groups)):
         raise ModelError(
@@ -307,7 +309,7 @@ def paired_difference(
     _, g = np.unique([groups[i] for i in keep], return_inverse=True)
     sums, counts = np.bincount(g, weights=d), np.bincount(g).astype(np.float64)
     out = {"diff": float(d.mean()), "n_images": len(keep), "n_groups": int(sums.size)}
-    if sums.size < 2:
+    if sums.size < max(2, min_groups):
         return {**out, "ci_low": math.nan, "ci_high": math.nan}
     pick = np.random.default_rng(seed).integers(0, sums.size, size=(n_boot, sums.size))
     boot = sums[pick].sum(axis=1) / counts[pick].sum(axis=1)

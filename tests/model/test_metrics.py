@@ -167,18 +167,21 @@ def test_paired_difference_resamples_whole_groups():
     a = [_abs_rel_image(0.2)] * 20
     b = [_abs_rel_image(0.3)] * 10 + [_abs_rel_image(0.1)] * 10
     groups = ["x"] * 10 + ["y"] * 10
-    d = paired_difference(a, b, groups, "all", "all", "abs_rel", n_boot=4000, seed=1)
+    d = paired_difference(a, b, groups, "all", "all", "abs_rel", n_boot=4000, seed=1, min_groups=2)
     assert d["diff"] == pytest.approx(0.0, abs=1e-12)
     assert (d["n_images"], d["n_groups"]) == (20, 2)
     # Two groups resampled: means -0.1 (y twice, p = 1/4), 0 or +0.1; the 95 % interval spans
     # both, where resampling the twenty frames one by one would give about +-0.045.
     assert d["ci_low"] == pytest.approx(-0.1) and d["ci_high"] == pytest.approx(0.1)
+    # By default two stations are too few for an interval: the mean alone.
+    d = paired_difference(a, b, groups, "all", "all", "abs_rel")
+    assert d["diff"] == pytest.approx(0.0, abs=1e-12) and math.isnan(d["ci_low"])
 
 
 def test_paired_difference_consistent_groups_and_degenerate_cases():
     a = [_abs_rel_image(0.2)] * 6
     b = [_abs_rel_image(0.1)] * 6
-    d = paired_difference(a, b, list("xxyyzz"), "all", "all", "abs_rel")
+    d = paired_difference(a, b, list("xxyyzz"), "all", "all", "abs_rel", min_groups=3)
     assert d["diff"] == pytest.approx(-0.1)
     assert d["ci_low"] == pytest.approx(-0.1) and d["ci_high"] == pytest.approx(-0.1)
     # One group: nothing to resample, so no interval (not a zero-width one).
