@@ -868,7 +868,8 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
         "Evaluate a trained LEAD model on a dataset split: the paper's metrics (AbsRel, SqRel,\n"
         "RMSE, RMSE log, delta < 1.25^k) per region (all valid GT; outside the partial-depth\n"
         "input) and range (<80 m, >80 m, all), the ablation rows STN / STN+PPG / STN+PPG+PDC,\n"
-        "the IP-Basic and MonoDepth2-P baselines, and the uncertainty's AUSE.",
+        "the IP-Basic and MonoDepth2-P baselines, the uncertainty's AUSE, and paired per-image\n"
+        "differences between rows with 95 % intervals over stations.",
     )
     parser.add_argument("checkpoint", help="RUN/model.pt (or a training checkpoint)")
     parser.add_argument("dataset", help="dataset folder")

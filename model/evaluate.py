@@ -395,8 +395,8 @@ def to_markdown(result: EvalResult, title: str = "LEAD evaluation") -> str:
             "Each cell is b - a averaged over the images both score, then the interval from "
             "resampling whole groups of near-duplicate frames (a TLS station, a KITTI drive); an "
             "interval that holds 0 means the order of the two rows is within what another draw "
-            "of test views could reverse. No interval with fewer than 5 groups. Negative is "
-            "better for errors, positive for δ.",
+            f"of test views could reverse. No interval with fewer than {M.MIN_GROUPS} groups. "
+            "Negative is better for errors, positive for δ.",
             "",
             "| b vs a | Region | Images | Groups | "
             + " | ".join(f"Δ {METRIC_HEADERS[m]}" for m in COMPARED_METRICS)
@@ -415,11 +415,11 @@ def to_markdown(result: EvalResult, title: str = "LEAD evaluation") -> str:
 
 
 def _fmt_diff(d: dict) -> str:
-    """'+0.064 [+0.014, +0.116]'; the interval is left out where there is none."""
+    """'+0.064 [+0.014, +0.116]'; the interval is left out where there is none (NaN)."""
     v, lo, hi = d["diff"], d["ci_low"], d["ci_high"]
-    if v is None or not math.isfinite(v):
+    if not math.isfinite(v):
         return "-"
-    if lo is None or hi is None or not (math.isfinite(lo) and math.isfinite(hi)):
+    if not (math.isfinite(lo) and math.isfinite(hi)):
         return f"{v:+.3f}"
     return f"{v:+.3f} [{lo:+.3f}, {hi:+.3f}]"
 

@@ -53,6 +53,8 @@ RANGE_BINS: dict[str, tuple[float, float]] = {
     "all": (0.0, math.inf),
 }
 REGIONS = ("all", "outside")
+# Fewer groups than this give no paired interval (`paired_difference`).
+MIN_GROUPS = 5
 SCALE_MODES = ("none", "M", "F", "P")
 
 
@@ -276,7 +278,7 @@ def paired_difference(
     n_boot: int = 2000,
     seed: int = 0,
     level: float = 0.95,
-    min_groups: int = 5,
+    min_groups: int = MIN_GROUPS,
 ) -> dict[str, float]:
     """Method b minus method a on the same images, with a cluster-bootstrap interval.
 
@@ -302,15 +304,15 @@ def paired_difference(
         for i in range(len(a))
         if a[i][region][range_bin] is not None and b[i][region][range_bin] is not None
     ]
-    nan = {"diff": math.nan, "ci_low": math.nan, "ci_high": math.nan}
+    no_interval = {"ci_low": math.nan, "ci_high": math.nan}
     if not keep:
-        return {**nan, "n_images": 0, "n_groups": 0}
+        return {"diff": math.nan, **no_interval, "n_images": 0, "n_groups": 0}
     d = np.array([b[i][region][range_bin][metric] - a[i][region][range_bin][metric] for i in keep])
     _, g = np.unique([groups[i] for i in keep], return_inverse=True)
     sums, counts = np.bincount(g, weights=d), np.bincount(g).astype(np.float64)
     out = {"diff": float(d.mean()), "n_images": len(keep), "n_groups": int(sums.size)}
     if sums.size < max(2, min_groups):
-        return {**out, "ci_low": math.nan, "ci_high": math.nan}
+        return {**out, **no_interval}
     pick = np.random.default_rng(seed).integers(0, sums.size, size=(n_boot, sums.size))
     boot = sums[pick].sum(axis=1) / counts[pick].sum(axis=1)
     lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
