@@ -28,6 +28,8 @@ train a preset, evaluate, and judge the issue's criteria.
    printed too, as information, and so are the paired per-image differences of each ablation
    step and of the full model against each baseline, with 95 % intervals that resample whole
    TLS stations (`model.metrics.paired_difference`): a station's frames are near-duplicates.
+   Between the tables, RMSE and delta < 1.25 by distance from the input footprint: how far
+   beyond the Tele-15's field of view each row holds.
 The peer figure is MonoDepth2-P (the teacher with P scaling) from the same run, as a ratio.
 Exit status 0 when every criterion passes, 1 otherwise.
 """
@@ -123,6 +125,17 @@ def print_table(table: dict, region: str, title: str) -> None:
         v = table[name][region]["all"]
         cells = " ".join(f"{v[k]:8.3f}" for k in SHOWN)
         print(f"  {name:<14} {sc.get(name, 'P'):<4} {v['n_images']:>4} {cells}")
+
+
+def print_by_distance(by_distance: dict) -> None:
+    """RMSE / delta1 by distance from the input footprint (`model.metrics.DISTANCE_BINS`)."""
+    bins = list(next(iter(by_distance.values())))
+    print("\nby distance from the input, in image widths (all valid GT; RMSE m / d<1.25):")
+    print(f"  {'method':<14} " + " ".join(f"{b:>15}" for b in bins))
+    for name in ROWS:
+        per = by_distance[name]
+        cells = " ".join(f"{per[b]['rmse']:7.3f} / {per[b]['a1']:.3f}" for b in bins)
+        print(f"  {name:<14} {cells}")
 
 
 def print_comparisons(comparisons: dict) -> None:
@@ -304,6 +317,7 @@ def main() -> int:
     )
     print_table(result.table, "outside", "Region: only pixels outside the partial-depth input")
     print_table(result.table, "all", "Region: all valid ground truth")
+    print_by_distance(result.by_distance)
     if not args.no_uncapped:
         # For information: the same table scoring the ground truth beyond the cap too (hills and
         # towers to 1.4 km that no signal of the rig reaches; see EvalConfig.max_gt_depth).

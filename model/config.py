@@ -46,7 +46,8 @@ class ModelConfig(_Strict):
     pdc_lambda: float = Field(1.0, ge=0)  # PDC weight of the partial depth (Eq. 4; not stated)
     mix_support: Literal["overlap", "crop"] = "overlap"  # median support in Eq. (1), see model.ppg
     # Each stage's depth keeps the measured depth where the partial depth has a return, before it
-    # is passed on (not in the paper; see model.ppg.keep_measured). Training and test alike.
+    # is passed on (not in the paper; see model.ppg.keep_measured). Training and test alike; at
+    # test time the output keeps them at the image's size too (model.inference.keep_returns).
     keep_measured: bool = False
     disc_width: int = Field(32, ge=1)
 

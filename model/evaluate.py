@@ -13,6 +13,9 @@ Rows (`METHODS`, each with its scale correction "SC", stated in every table):
   oracle rows of Tab. 1, for reference.
 With several KITTI resampling modes in the split (the manifest's "resampling"), the full model is
 also scored per mode, as "STN+PPG+PDC [mode]" (Tab. 4).
+With the config's `model.keep_measured` the three propagated rows keep the LiDAR's returns at
+the ground truth's size, as `model.inference.predict` does (`keep_returns`).
+Every row is also scored by distance from the input footprint (`model.metrics.DISTANCE_BINS`).
 Metrics and their protocol: `model.metrics`. Predictions are resized to the ground truth's size.
 """
 
@@ -45,6 +48,7 @@ METHODS: dict[str, tuple[str, str]] = {
     "Teacher-F": ("teacher", "F"),
 }
 UNCERTAIN = ("STN+PPG", "STN+PPG+PDC")  # rows with an uncertainty map (the samples' std)
+COMPOSED = ("stn", "mean", "pdc")  # the propagated rows (`model.ppg.COMPOSITIONS`)
 AUSE_METRICS = ("rmse", "abs_rel", "a1")
 FULL = "STN+PPG+PDC"
 # (a, b) pairs scored image by image as b - a (`model.metrics.paired_difference`): each step of
@@ -76,6 +80,9 @@ class EvalResult:
     panels: list[Path]
     gt_range: tuple[float, float | None]  # metres, the scored ground truth (None: no cap)
     comparisons: dict = field(default_factory=dict)
+    # {method: {distance bin: {metric: mean, "n_images": k}}}: every valid GT pixel by its
+    # distance from the input footprint (`model.metrics.DISTANCE_BINS`), range bin "all".
+    by_distance: dict = field(default_factory=dict)
 
 
 def _resize_to(x: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -95,7 +102,7 @@ def evaluate(
     truth. Writes panels for the first cfg.n_panels samples into out_dir/panels when out_dir."""
     import torch
 
-    from model.inference import predict_network, to_network
+    from model.inference import keep_returns, predict_network, to_network
 
     # The generator's dropout samples (STN+PPG, PDC, the uncertainty) are drawn from a stream
     # seeded per image, so a table is reproducible and does not depend on the images before it.
@@ -104,6 +111,7 @@ def evaluate(
 
     n = len(source) if cfg.max_samples is None else min(len(source), cfg.max_samples)
     scores: dict[str, list] = {k: [] for k in METHODS}
+    far: dict[str, list] = {k: [] for k in METHODS}  # per image, `M.score_masks` by distance
     curves: dict[str, dict[str, dict[str, list]]] = {
         k: {r: {m: [] for m in AUSE_METRICS} for r in M.REGIONS} for k in UNCERTAIN
     }
@@ -125,23 +133,30 @@ def evaluate(
         rgb, part = to_network(model, s.image, s.partial_depth)
         with torch.random.fork_rng(devices=rng_devices):
             torch.manual_seed(cfg.seed * 1_000_003 + i)
-            outs = predict_network(model, rgb, part, ("stn", "mean", "pdc"))
+            outs = predict_network(model, rgb, part, COMPOSED)
         up = {k: _resize_to(d[0, 0].float().cpu().numpy(), size) for k, (d, _) in outs.items()}
         unc = {
             k: _resize_to(u[0, 0].float().cpu().numpy(), size)
             for k, (_, u) in outs.items()
             if u is not None
         }
+        if model.config.model.keep_measured:  # the returns at the GT's size, as `predict` does
+            for k in COMPOSED:
+                up[k], u = keep_returns(up[k], unc.get(k), partial)
+                if u is not None:
+                    unc[k] = u
         up["ip_basic"] = ip_basic_extend(partial)
         teacher_keep.append((i, outs["teacher"][0][0, 0].float().cpu().numpy()))
         m_factors.append(M.scale_factor("M", up["teacher"], gt, partial, **_gt_range(cfg)))
         scaled = {}
+        dist = M.distance_masks(gt, partial, **_gt_range(cfg))
         for name, (src, mode) in METHODS.items():
             if mode == "F":
                 continue
             pred = up[src] * M.scale_factor(mode, up[src], gt, partial, **_gt_range(cfg))
             scaled[name] = pred
             scores[name].append(_score(pred, gt, partial, cfg))
+            far[name].append(M.score_masks(pred, gt, dist, cfg.min_depth, cfg.max_depth))
         mode_name = s.record.resampling or ""
         by_mode.setdefault(mode_name, []).append(scores[FULL][-1])
         for name in UNCERTAIN:
@@ -180,8 +195,12 @@ def evaluate(
         partial = s.partial_depth.astype(np.float32)
         if partial.shape != gt.shape:
             partial = resize_sparse_depth(partial, *gt.shape)
-        scores["Teacher-F"].append(_score(_resize_to(t, gt.shape) * fixed, gt, partial, cfg))
+        pred = _resize_to(t, gt.shape) * fixed
+        scores["Teacher-F"].append(_score(pred, gt, partial, cfg))
+        dist = M.distance_masks(gt, partial, **_gt_range(cfg))
+        far["Teacher-F"].append(M.score_masks(pred, gt, dist, cfg.min_depth, cfg.max_depth))
     table = {name: M.aggregate(rows) for name, rows in scores.items()}
+    by_distance = {name: M.aggregate_bins(rows, M.DISTANCE_BINS) for name, rows in far.items()}
     modes = sorted(k for k in by_mode if k)
     if len(modes) > 1:
         for k in modes:
@@ -225,6 +244,7 @@ def evaluate(
         panels,
         (cfg.min_depth, cfg.max_gt_depth),
         comparisons,
+        by_distance,
     )
 
 
@@ -373,6 +393,8 @@ def to_markdown(result: EvalResult, title: str = "LEAD evaluation") -> str:
                     + " | ".join(cells)
                     + " |"
                 )
+    if result.by_distance:
+        lines += _distance_lines(result)
     lines += ["", "## Uncertainty (sparsification, AUSE; lower is better)", ""]
     lines.append(
         "| Method | Region | "
@@ -414,6 +436,31 @@ def to_markdown(result: EvalResult, title: str = "LEAD evaluation") -> str:
     return "\n".join(lines) + "\n"
 
 
+def _distance_lines(result: EvalResult) -> list[str]:
+    bins = list(M.DISTANCE_BINS)
+    counts = next(iter(result.by_distance.values()))
+    lines = [
+        "",
+        "## Error by distance from the input (all valid ground truth, range all)",
+        "",
+        "Each pixel by its distance from the partial depth's footprint, in fractions of the "
+        "image width (inside: the footprint); each cell is RMSE (m) / δ<1.25, averaged over the "
+        "images with pixels in the bin (images: "
+        + ", ".join(f"{b} {counts[b]['n_images']}" for b in bins)
+        + ").",
+        "",
+        "| Method | SC | " + " | ".join(bins) + " |",
+        "|---|---|" + "---|" * len(bins),
+    ]
+    for name, per in result.by_distance.items():
+        cells = [
+            "-" if per[b]["n_images"] == 0 else f"{_fmt(per[b]['rmse'])} / {_fmt(per[b]['a1'])}"
+            for b in bins
+        ]
+        lines.append(f"| {name} | {result.scale_modes.get(name, '')} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _fmt_diff(d: dict) -> str:
     """'+0.064 [+0.014, +0.116]'; the interval is left out where there is none (NaN)."""
     v, lo, hi = d["diff"], d["ci_low"], d["ci_high"]
@@ -432,8 +479,8 @@ def _fmt(v) -> str:
 
 def write_outputs(result: EvalResult, out_dir: Path) -> list[Path]:
     """results.md, results.json (the table), sparsification.json, comparisons.json (the paired
-    differences) and scored.json (what was scored: images, ground-truth range, scale modes) into
-    out_dir."""
+    differences), by_distance.json (the errors by distance from the input) and scored.json (what
+    was scored: images, ground-truth range, scale modes) into out_dir."""
     out_dir = Path(out_dir)
     paths = [
         out_dir / "results.md",
@@ -441,6 +488,7 @@ def write_outputs(result: EvalResult, out_dir: Path) -> list[Path]:
         out_dir / "sparsification.json",
         out_dir / "scored.json",
         out_dir / "comparisons.json",
+        out_dir / "by_distance.json",
     ]
     scored = {
         "n_images": result.n_images,
@@ -454,4 +502,7 @@ def write_outputs(result: EvalResult, out_dir: Path) -> list[Path]:
     atomic_write(paths[2], (json.dumps(_clean(result.sparsification), indent=2) + "\n").encode())
     atomic_write(paths[3], (json.dumps(scored, indent=2) + "\n").encode())
     atomic_write(paths[4], (json.dumps(_clean(result.comparisons), indent=2) + "\n").encode())
+    bins = {k: list(v) for k, v in M.DISTANCE_BINS.items()}  # inf -> null: no upper bound
+    by_distance = {"bins": bins, "methods": result.by_distance}
+    atomic_write(paths[5], (json.dumps(_clean(by_distance), indent=2) + "\n").encode())
     return paths

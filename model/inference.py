@@ -147,6 +147,25 @@ def predict_network(
     return out
 
 
+def keep_returns(
+    depth: np.ndarray, uncertainty: np.ndarray | None, partial: np.ndarray
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """`ModelConfig.keep_measured` at the output's resolution. depth, uncertainty, partial:
+    (H, W) metres on one grid (partial: 0 or NaN = no return) -> the depth with the LiDAR's
+    returns put back, and the uncertainty 0 there.
+
+    The networks run at the config's size, where every stage keeps the returns; the bilinear
+    resize back to the image blends each of them with its neighbours' estimates (at 160x96 for
+    a 480x320 image, half the footprint's pixels are returns). Where the rig measured, the
+    output is its measurement, and the spread of the generator's samples says nothing about it.
+    """
+    on = np.nan_to_num(partial) > 0
+    depth = np.where(on, partial, depth).astype(np.float32)
+    if uncertainty is not None:
+        uncertainty = np.where(on, 0.0, uncertainty).astype(np.float32)
+    return depth, uncertainty
+
+
 def predict(
     model: LoadedModel,
     image: np.ndarray,
@@ -155,14 +174,19 @@ def predict(
     composition: str = "pdc",
 ) -> Prediction:
     """image: (H, W, 3) uint8 RGB; partial_depth: (H, W) metres, 0 = none; K: (3, 3) pixels.
-    composition: "pdc" (the full model, STN+PPG+PDC), "mean" (STN+PPG) or "stn"."""
+    composition: "pdc" (the full model, STN+PPG+PDC), "mean" (STN+PPG) or "stn". With the
+    config's `model.keep_measured` the returns are kept at the image's size (`keep_returns`)."""
     _check_inputs(image, partial_depth, K)
     rgb, part = to_network(model, image, partial_depth)
     out = predict_network(model, rgb, part, (composition,))
     size = image.shape[:2]
     depth, unc = out[composition]
+    depth_np = _back(depth, size).astype(np.float32)
+    unc_np = None if unc is None else _back(unc, size).astype(np.float32)
+    if model.config.model.keep_measured:
+        depth_np, unc_np = keep_returns(depth_np, unc_np, partial_depth)
     return Prediction(
-        depth=_back(depth, size).astype(np.float32),
-        uncertainty=None if unc is None else _back(unc, size).astype(np.float32),
+        depth=depth_np,
+        uncertainty=unc_np,
         teacher=_back(out["teacher"][0], size).astype(np.float32),
     )

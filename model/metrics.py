@@ -53,6 +53,17 @@ RANGE_BINS: dict[str, tuple[float, float]] = {
     "all": (0.0, math.inf),
 }
 REGIONS = ("all", "outside")
+# Distance of a pixel from the input footprint (`footprint_distance`), in fractions of the image
+# width: (low, high]. "inside" is the footprint itself. How far beyond the sensor's field of view
+# the extension still holds is what a rig's user needs from an extender; a Tele-15 footprint in
+# a 70-degree camera spans about a fifth of the width, so the sides lie up to ~0.4 away.
+DISTANCE_BINS: dict[str, tuple[float, float]] = {
+    "inside": (0.0, 0.0),
+    "0-0.1": (0.0, 0.1),
+    "0.1-0.2": (0.1, 0.2),
+    "0.2-0.3": (0.2, 0.3),
+    ">0.3": (0.3, math.inf),
+}
 # Fewer groups than this give no paired interval (`paired_difference`).
 MIN_GROUPS = 5
 SCALE_MODES = ("none", "M", "F", "P")
@@ -147,6 +158,43 @@ def input_footprint(partial: np.ndarray) -> np.ndarray:
     return out.astype(bool) | on
 
 
+def footprint_distance(partial: np.ndarray) -> np.ndarray:
+    """(H, W) float32: each pixel's Euclidean distance from the input footprint
+    (`input_footprint`) in pixels, 0 on the footprint; inf everywhere when nothing is measured."""
+    foot = input_footprint(partial)
+    if not foot.any():
+        return np.full(partial.shape, np.inf, np.float32)
+    return cv2.distanceTransform((~foot).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+
+
+def distance_masks(
+    gt: np.ndarray, partial: np.ndarray, min_depth: float = 1e-3, max_gt_depth: float | None = None
+) -> dict[str, np.ndarray]:
+    """{distance bin: valid GT pixels in it} for `DISTANCE_BINS` (fractions of the width); all
+    empty when nothing is measured (no footprint to be far from)."""
+    frac = footprint_distance(partial) / gt.shape[1]
+    valid = valid_gt(gt, min_depth, max_gt_depth) & np.isfinite(frac)
+    out = {}
+    for name, (lo, hi) in DISTANCE_BINS.items():
+        out[name] = valid & (frac == 0) if hi == 0 else valid & (frac > lo) & (frac <= hi)
+    return out
+
+
+def score_masks(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    masks: dict[str, np.ndarray],
+    min_depth: float = 1e-3,
+    max_depth: float = 1000.0,
+) -> dict[str, dict[str, float] | None]:
+    """{name: metrics or None (no pixel)} of one already-scaled prediction over each of `masks`
+    (e.g. `distance_masks`), clamped as `score_image`."""
+    if pred.shape != gt.shape:
+        raise ModelError(f"pred and gt must share a shape, got {pred.shape} and {gt.shape}")
+    pred = np.clip(pred, min_depth, max_depth)
+    return {name: depth_errors(pred[m], gt[m]) if m.any() else None for name, m in masks.items()}
+
+
 def region_masks(
     gt: np.ndarray,
     partial: np.ndarray,
@@ -189,14 +237,20 @@ def aggregate(
 ) -> dict[str, dict[str, dict[str, float]]]:
     """Mean over images of `score_image` results -> {region: {bin: {metric: mean, "n_images": k}}}.
     A bin no image has pixels in gets NaN metrics and n_images 0."""
-    out: dict[str, dict[str, dict[str, float]]] = {}
-    for region in REGIONS:
-        out[region] = {}
-        for name in RANGE_BINS:
-            rows = [s[region][name] for s in scores if s[region][name] is not None]
-            agg = {k: float(np.mean([r[k] for r in rows])) if rows else math.nan for k in METRICS}
-            agg["n_images"] = len(rows)
-            out[region][name] = agg
+    return {region: aggregate_bins([s[region] for s in scores], RANGE_BINS) for region in REGIONS}
+
+
+def aggregate_bins(
+    scores: list[dict[str, dict[str, float] | None]], bins: Iterable[str]
+) -> dict[str, dict[str, float]]:
+    """Mean over images of {bin: metrics or None} -> {bin: {metric: mean, "n_images": k}} (each
+    bin over the images that have pixels in it; NaN and 0 where none has)."""
+    out: dict[str, dict[str, float]] = {}
+    for name in bins:
+        rows = [s[name] for s in scores if s[name] is not None]
+        agg = {k: float(np.mean([r[k] for r in rows])) if rows else math.nan for k in METRICS}
+        agg["n_images"] = len(rows)
+        out[name] = agg
     return out
 
 

@@ -109,6 +109,8 @@ def test_train_then_eval(ds, tmp_path, capsys):
     pred = predict(model, s.image, s.partial_depth, s.K)
     assert pred.depth.shape == s.image.shape[:2] and pred.uncertainty.shape == s.image.shape[:2]
     assert np.isfinite(pred.depth).all() and (pred.uncertainty >= 0).all()
+    on = s.partial_depth > 0  # the tiny preset keeps the returns, at the image's size too
+    assert on.any() and np.array_equal(pred.depth[on], s.partial_depth[on].astype(np.float32))
     # The ground-truth cap from the command line: 0 scores all of it; a negative one is refused.
     assert cli.eval_main([str(run / "model.pt"), str(ds), "--max-gt-depth", "0"]) == 0
     assert "(no cap)" in capsys.readouterr().out
@@ -140,6 +142,13 @@ def test_train_then_eval(ds, tmp_path, capsys):
     want = table["STN+PPG+PDC"]["all"]["all"]["rmse"] - table["STN+PPG"]["all"]["all"]["rmse"]
     assert step["diff"] == pytest.approx(want)
     assert "## Paired differences" in (out / "results.md").read_text()
+    # Errors by distance from the input: the footprint bin holds every scored image.
+    far = json.loads((out / "by_distance.json").read_text())
+    assert list(far["bins"]) == ["inside", "0-0.1", "0.1-0.2", "0.2-0.3", ">0.3"]
+    assert far["bins"][">0.3"] == [0.3, None]
+    assert far["methods"]["STN+PPG+PDC"]["inside"]["n_images"] == 2
+    assert set(far["methods"]) == set(table)
+    assert "## Error by distance from the input" in (out / "results.md").read_text()
     scored = json.loads((out / "scored.json").read_text())
     assert scored["gt_max_depth_m"] == 500.0 and scored["n_images"] == 2
     assert cli.eval_main([str(run / "model.pt"), str(ds), "--max-gt-depth", "-5"]) == 2

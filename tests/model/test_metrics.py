@@ -9,15 +9,20 @@ import pytest
 
 from model.errors import ModelError
 from model.metrics import (
+    DISTANCE_BINS,
     aggregate,
+    aggregate_bins,
     ause,
     depth_errors,
+    distance_masks,
     fixed_scale,
+    footprint_distance,
     input_footprint,
     paired_difference,
     region_masks,
     scale_factor,
     score_image,
+    score_masks,
 )
 
 
@@ -84,6 +89,58 @@ def test_regions_and_range_bins():
     assert s["outside"]["<80m"]["abs_rel"] == pytest.approx(0.5)  # the 10 m and 50 m pixels
     assert s["outside"][">80m"]["rmse"] == 0.0  # only the 100 m pixel
     assert s["outside"]["all"]["a1"] == pytest.approx(2 / 3)
+
+
+def test_footprint_distance_by_hand():
+    partial = np.zeros((5, 20))
+    partial[1:4, 2:5] = 10.0  # a dense 3x3 footprint in columns 2-4
+    d = footprint_distance(partial)
+    assert d.dtype == np.float32 and d.shape == (5, 20)
+    assert (d[1:4, 2:5] == 0).all()
+    assert d[2, 9] == pytest.approx(5.0, abs=1e-3)  # 5 px right of column 4
+    assert d[2, 0] == pytest.approx(2.0, abs=1e-3)
+    assert d[0, 9] == pytest.approx(math.hypot(5, 1), abs=1e-2)  # off the corner (1, 4)
+    assert np.isinf(footprint_distance(np.zeros((3, 3)))).all()
+
+
+def test_distance_bins_split_the_valid_ground_truth_by_width_fraction():
+    # Width 100: one footprint column at x = 0; x is then the distance in pixels.
+    gt = np.full((2, 100), 30.0)
+    gt[1, 50] = np.nan  # not valid: in no bin
+    partial = np.zeros((2, 100))
+    partial[:, 0] = 30.0
+    masks = distance_masks(np.nan_to_num(gt), partial)
+    assert list(masks) == list(DISTANCE_BINS)
+    cols = {k: sorted(set(np.nonzero(m)[1].tolist())) for k, m in masks.items()}
+    assert cols["inside"] == [0]
+    assert cols["0-0.1"] == list(range(1, 11))  # (0, 0.1 W]
+    assert cols["0.1-0.2"] == list(range(11, 21))
+    assert cols["0.2-0.3"] == list(range(21, 31))
+    assert cols[">0.3"] == list(range(31, 100))
+    total = sum(m.astype(int) for m in masks.values())
+    assert (total == np.isfinite(gt)).all()  # a partition of the valid pixels
+    assert not any(m.any() for m in distance_masks(gt, np.zeros((2, 100))).values())
+
+
+def test_errors_by_distance_grow_where_the_prediction_drifts():
+    # Exact on the footprint, 10 % too far 1-10 px away, 50 % too far beyond 30 px.
+    gt = np.full((1, 100), 20.0)
+    partial = np.zeros((1, 100))
+    partial[0, 0] = 20.0
+    pred = gt.copy()
+    pred[0, 1:11] = 22.0
+    pred[0, 31:] = 30.0
+    s = score_masks(pred, gt, distance_masks(gt, partial))
+    assert s["inside"]["rmse"] == 0.0 and s["0.1-0.2"]["abs_rel"] == 0.0
+    assert s["0-0.1"]["abs_rel"] == pytest.approx(0.1) and s["0-0.1"]["a1"] == 1.0
+    assert s[">0.3"]["rmse"] == pytest.approx(10.0) and s[">0.3"]["a1"] == 0.0
+    empty = score_masks(pred, gt, {"none": np.zeros((1, 100), bool)})
+    assert empty == {"none": None}
+    agg = aggregate_bins([s, {**s, ">0.3": None}], DISTANCE_BINS)
+    assert agg[">0.3"]["n_images"] == 1 and agg[">0.3"]["rmse"] == pytest.approx(10.0)
+    assert agg["inside"]["n_images"] == 2
+    with pytest.raises(ModelError, match="share a shape"):
+        score_masks(pred[:, :50], gt, {})
 
 
 def test_aggregate_averages_per_image_not_per_pixel():
