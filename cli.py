@@ -867,9 +867,11 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
         "lead-eval",
         "Evaluate a trained LEAD model on a dataset split: the paper's metrics (AbsRel, SqRel,\n"
         "RMSE, RMSE log, delta < 1.25^k) per region (all valid GT; outside the partial-depth\n"
-        "input) and range (<80 m, >80 m, all), the ablation rows STN / STN+PPG / STN+PPG+PDC,\n"
-        "the IP-Basic and MonoDepth2-P baselines, the uncertainty's AUSE, and paired per-image\n"
-        "differences between rows with 95 % intervals over stations.",
+        "input) and range (<80 m, >80 m, all), the ablation rows STN / STN+PPG / STN+PPG+PDC\n"
+        "(the paper's compositions; with model.keep_measured also the rows '+keep', what\n"
+        "predict returns), the IP-Basic and MonoDepth2-P baselines, the uncertainty's AUSE,\n"
+        "errors by distance from the input, and paired per-image differences between rows with\n"
+        "95 % intervals over stations.",
     )
     parser.add_argument("checkpoint", help="RUN/model.pt (or a training checkpoint)")
     parser.add_argument("dataset", help="dataset folder")
@@ -880,7 +882,8 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument(
         "--out",
-        help="write results.md, results.json, sparsification.json, comparisons.json and panels/ here",
+        help="write results.md, results.json, sparsification.json, comparisons.json, "
+        "by_distance.json and panels/ here",
     )
     parser.add_argument(
         "--config", help="YAML file of evaluation settings (split, depth clamp, panels, ...)"

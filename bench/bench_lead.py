@@ -29,7 +29,11 @@ train a preset, evaluate, and judge the issue's criteria.
    step and of the full model against each baseline, with 95 % intervals that resample whole
    TLS stations (`model.metrics.paired_difference`): a station's frames are near-duplicates.
    Between the tables, RMSE and delta < 1.25 by distance from the input footprint: how far
-   beyond the Tele-15's field of view each row holds.
+   beyond the Tele-15's field of view each row holds. The ablation rows are the paper's
+   test-time compositions; a model trained with `model.keep_measured` (the cpu and tiny
+   presets) also gets the rows "+keep", what `predict` returns for it (`model.evaluate.KEPT`):
+   the baseline criteria are required of both full models, the ablation of the paper's rows,
+   and the kept rows' own last step (PDC+keep against the kept mean) is reported.
 The peer figure is MonoDepth2-P (the teacher with P scaling) from the same run, as a ratio.
 Exit status 0 when every criterion passes, 1 otherwise.
 """
@@ -47,10 +51,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 BIN = ROOT / ".venv" / "bin"
-ROWS = ("STN", "STN+PPG", "STN+PPG+PDC", "IP-Basic", "MonoDepth2-P")
+ROWS = ("STN", "STN+PPG", "STN+PPG+PDC", "STN+PPG+keep", "STN+PPG+PDC+keep", "IP-Basic",
+        "MonoDepth2-P")  # fmt: skip
 SHOWN = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 HEAD = ("AbsRel", "SqRel", "RMSE", "RMSElog", "d<1.25", "d<1.25^2", "d<1.25^3")
 FULL, TEACHER_P, IPB = "STN+PPG+PDC", "MonoDepth2-P", "IP-Basic"
+FULL_KEPT, MEAN_KEPT = "STN+PPG+PDC+keep", "STN+PPG+keep"
 
 
 def _seeds(text: str) -> list[int]:
@@ -119,23 +125,23 @@ def _parse_set(items: list[str]) -> dict:
 
 def print_table(table: dict, region: str, title: str) -> None:
     print(f"\n{title} (range bin: all; metrics averaged per image)")
-    print(f"  {'method':<14} {'SC':<4} {'imgs':>4} " + " ".join(f"{h:>8}" for h in HEAD))
+    print(f"  {'method':<17} {'SC':<4} {'imgs':>4} " + " ".join(f"{h:>8}" for h in HEAD))
     sc = {"IP-Basic": "none"}
-    for name in ROWS:
+    for name in (r for r in ROWS if r in table):
         v = table[name][region]["all"]
         cells = " ".join(f"{v[k]:8.3f}" for k in SHOWN)
-        print(f"  {name:<14} {sc.get(name, 'P'):<4} {v['n_images']:>4} {cells}")
+        print(f"  {name:<17} {sc.get(name, 'P'):<4} {v['n_images']:>4} {cells}")
 
 
 def print_by_distance(by_distance: dict) -> None:
     """RMSE / delta1 by distance from the input footprint (`model.metrics.DISTANCE_BINS`)."""
     bins = list(next(iter(by_distance.values())))
     print("\nby distance from the input, in image widths (all valid GT; RMSE m / d<1.25):")
-    print(f"  {'method':<14} " + " ".join(f"{b:>15}" for b in bins))
-    for name in ROWS:
+    print(f"  {'method':<17} " + " ".join(f"{b:>15}" for b in bins))
+    for name in (r for r in ROWS if r in by_distance):
         per = by_distance[name]
         cells = " ".join(f"{per[b]['rmse']:7.3f} / {per[b]['a1']:.3f}" for b in bins)
-        print(f"  {name:<14} {cells}")
+        print(f"  {name:<17} {cells}")
 
 
 def print_comparisons(comparisons: dict) -> None:
@@ -146,7 +152,7 @@ def print_comparisons(comparisons: dict) -> None:
         for region, per in regions.items():
             r, d = per["rmse"], per["a1"]
             print(
-                f"  {pair:<28} {region:<8} RMSE {r['diff']:+7.3f} [{r['ci_low']:+7.3f}, "
+                f"  {pair:<34} {region:<8} RMSE {r['diff']:+7.3f} [{r['ci_low']:+7.3f}, "
                 f"{r['ci_high']:+7.3f}]  d<1.25 {d['diff']:+.4f} [{d['ci_low']:+.4f}, "
                 f"{d['ci_high']:+.4f}]  ({r['n_images']} images, {r['n_groups']} stations)"
             )
@@ -168,30 +174,55 @@ def _ablation(table: dict, region: str) -> list[tuple[str, bool, str]]:
     ]
 
 
+def _baselines(o: dict, full: str) -> list[tuple[str, bool, str]]:
+    f, t, ip = o[full], o[TEACHER_P], o[IPB]
+    tag = "full" if full == FULL else "full+keep"
+    return [
+        (f"RMSE: {tag} < IP-Basic", f["rmse"] < ip["rmse"], f"{f['rmse']:.3f} vs {ip['rmse']:.3f}"),
+        (f"RMSE: {tag} < MonoDepth2-P", f["rmse"] < t["rmse"], f"{f['rmse']:.3f} vs {t['rmse']:.3f}"),
+        (f"d<1.25: {tag} > IP-Basic", f["a1"] > ip["a1"], f"{f['a1']:.3f} vs {ip['a1']:.3f}"),
+        (f"d<1.25: {tag} > MonoDepth2-P", f["a1"] > t["a1"], f"{f['a1']:.3f} vs {t['a1']:.3f}"),
+        (
+            f"RMSE: {tag} <= 0.9 x MonoDepth2-P",
+            f["rmse"] <= 0.9 * t["rmse"],
+            f"ratio {f['rmse'] / t['rmse']:.3f}",
+        ),
+    ]  # fmt: skip
+
+
+def kept_step(table: dict, region: str) -> list[tuple[str, bool, str]]:
+    """The kept rows' last step, PDC+keep against the kept mean (reported, not required)."""
+    if FULL_KEPT not in table:
+        return []
+    b, c = (table[k][region]["all"] for k in (MEAN_KEPT, FULL_KEPT))
+    return [
+        (
+            f"kept RMSE ({region}): STN+PPG+keep > full+keep",
+            b["rmse"] > c["rmse"],
+            f"{b['rmse']:.3f} > {c['rmse']:.3f}",
+        ),
+        (
+            f"kept d<1.25 ({region}): STN+PPG+keep < full+keep",
+            b["a1"] < c["a1"],
+            f"{b['a1']:.4f} < {c['a1']:.4f}",
+        ),
+    ]
+
+
 def criteria(table: dict) -> list[tuple[str, bool, str]]:
     """The issue's done-when checks: the comparisons with the baselines outside the input, range
     bin "all"; the ablation order over all valid ground truth, the region of the paper's
     ablation (Tab. 5, KITTI's whole ground truth), where PDC's use of the partial depth counts.
-    Outside the input PDC only helps near the input (see `ablation_outside`)."""
-    o = {k: table[k]["outside"]["all"] for k in ROWS}
-    f, t, ip = o[FULL], o[TEACHER_P], o[IPB]
-    out = [
-        ("RMSE: full < IP-Basic", f["rmse"] < ip["rmse"], f"{f['rmse']:.3f} vs {ip['rmse']:.3f}"),
-        ("RMSE: full < MonoDepth2-P", f["rmse"] < t["rmse"], f"{f['rmse']:.3f} vs {t['rmse']:.3f}"),
-        ("d<1.25: full > IP-Basic", f["a1"] > ip["a1"], f"{f['a1']:.3f} vs {ip['a1']:.3f}"),
-        ("d<1.25: full > MonoDepth2-P", f["a1"] > t["a1"], f"{f['a1']:.3f} vs {t['a1']:.3f}"),
-        (
-            "RMSE: full <= 0.9 x MonoDepth2-P",
-            f["rmse"] <= 0.9 * t["rmse"],
-            f"ratio {f['rmse'] / t['rmse']:.3f}",
-        ),
-    ]
+    Outside the input PDC only helps near the input (see `reported`). With the kept rows the
+    baseline checks are required of the kept full model too."""
+    o = {k: table[k]["outside"]["all"] for k in ROWS if k in table}
+    out = _baselines(o, FULL) + (_baselines(o, FULL_KEPT) if FULL_KEPT in o else [])
     return out + _ablation(table, "all")
 
 
-def ablation_outside(table: dict) -> list[tuple[str, bool, str]]:
-    """The same ablation order outside the input, reported, not required."""
-    return _ablation(table, "outside")
+def reported(table: dict) -> list[tuple[str, bool, str]]:
+    """The ablation order outside the input and the kept rows' last step: not required."""
+    return _ablation(table, "outside") + kept_step(table, "all") + kept_step(table, "outside")
 
 
 def main() -> int:
@@ -337,12 +368,15 @@ def main() -> int:
     t, f = result.table[TEACHER_P]["outside"]["all"], result.table[FULL]["outside"]["all"]
     print(f"peer: MonoDepth2-P RMSE {t['rmse']:.3f} m; full model / MonoDepth2-P = "
           f"{f['rmse'] / t['rmse']:.3f}")  # fmt: skip
+    if FULL_KEPT in result.table:
+        k = result.table[FULL_KEPT]["outside"]["all"]
+        print(f"      full model + keep / MonoDepth2-P = {k['rmse'] / t['rmse']:.3f}")
     checks = criteria(result.table)
     print("\ncriteria (range bin all; baselines outside the input, ablation over all valid GT):")
     for name, ok, detail in checks:
         print(f"  {'PASS' if ok else 'FAIL'}  {name:<50} {detail}")
     print("reported, not required:")
-    for name, ok, detail in ablation_outside(result.table):
+    for name, ok, detail in reported(result.table):
         print(f"  {'holds' if ok else 'fails'} {name:<50} {detail}")
     print_comparisons(result.comparisons)
     ok = all(c[1] for c in checks)

@@ -13,8 +13,13 @@ Rows (`METHODS`, each with its scale correction "SC", stated in every table):
   oracle rows of Tab. 1, for reference.
 With several KITTI resampling modes in the split (the manifest's "resampling"), the full model is
 also scored per mode, as "STN+PPG+PDC [mode]" (Tab. 4).
-With the config's `model.keep_measured` the three propagated rows keep the LiDAR's returns at
-the ground truth's size, as `model.inference.predict` does (`keep_returns`).
+The three ablation rows are the paper's test-time compositions, Eq. (1)-(4) as printed. With the
+config's `model.keep_measured` (not in the paper) two more rows, "STN+PPG+keep" and
+"STN+PPG+PDC+keep", score what `model.inference.predict` returns for such a model: every stage
+keeps the measured depth and the output keeps the LiDAR's returns at the ground truth's size
+(`keep_returns`). Keeping the returns makes Eq. (4)'s pull towards the partial depth moot, the
+very thing the paper adds PDC for ("the mean ... cannot take advantage of partial depth map"),
+so the paper's ablation is scored on the paper's compositions and the kept rows beside it.
 Every row is also scored by distance from the input footprint (`model.metrics.DISTANCE_BINS`).
 Metrics and their protocol: `model.metrics`. Predictions are resized to the ground truth's size.
 """
@@ -47,10 +52,18 @@ METHODS: dict[str, tuple[str, str]] = {
     "Teacher-M": ("teacher", "M"),
     "Teacher-F": ("teacher", "F"),
 }
+# The rows of a model that keeps the measured depth (`model.keep_measured`): name -> (prediction
+# source, scale mode); sources "mean_keep" and "pdc_keep" are the compositions with every stage
+# keeping the returns and the output keeping them at the ground truth's size.
+KEPT: dict[str, tuple[str, str]] = {
+    "STN+PPG+keep": ("mean_keep", "P"),
+    "STN+PPG+PDC+keep": ("pdc_keep", "P"),
+}
 UNCERTAIN = ("STN+PPG", "STN+PPG+PDC")  # rows with an uncertainty map (the samples' std)
 COMPOSED = ("stn", "mean", "pdc")  # the propagated rows (`model.ppg.COMPOSITIONS`)
 AUSE_METRICS = ("rmse", "abs_rel", "a1")
 FULL = "STN+PPG+PDC"
+FULL_KEPT = "STN+PPG+PDC+keep"  # what `predict` returns for a model with `keep_measured`
 # (a, b) pairs scored image by image as b - a (`model.metrics.paired_difference`): each step of
 # the ablation (Tab. 5) and the full model against each baseline. Differences of a few
 # centimetres between rows are common on small test sets; the interval says whether the order
@@ -60,6 +73,14 @@ COMPARISONS = (
     ("STN+PPG", "STN+PPG+PDC"),
     ("MonoDepth2-P", "STN+PPG+PDC"),
     ("IP-Basic", "STN+PPG+PDC"),
+)
+# With the kept rows: their own last ablation step, what keeping the returns changes, and the
+# kept full model against each baseline.
+KEPT_COMPARISONS = (
+    ("STN+PPG+keep", "STN+PPG+PDC+keep"),
+    ("STN+PPG+PDC", "STN+PPG+PDC+keep"),
+    ("MonoDepth2-P", "STN+PPG+PDC+keep"),
+    ("IP-Basic", "STN+PPG+PDC+keep"),
 )
 COMPARED_METRICS = ("rmse", "a1", "abs_rel")
 
@@ -109,11 +130,19 @@ def evaluate(
     # torch.manual_seed reseeds every CUDA device, so all of them are forked and restored.
     rng_devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
 
+    kept = model.config.model.keep_measured
+    methods = {}  # the kept rows right after the full model's
+    for name, row in METHODS.items():
+        methods[name] = row
+        if name == FULL and kept:
+            methods.update(KEPT)
+    uncertain = UNCERTAIN + (tuple(KEPT) if kept else ())
+    shown = FULL_KEPT if kept else FULL  # the panels show what `predict` returns
     n = len(source) if cfg.max_samples is None else min(len(source), cfg.max_samples)
-    scores: dict[str, list] = {k: [] for k in METHODS}
-    far: dict[str, list] = {k: [] for k in METHODS}  # per image, `M.score_masks` by distance
+    scores: dict[str, list] = {k: [] for k in methods}
+    far: dict[str, list] = {k: [] for k in methods}  # per image, `M.score_masks` by distance
     curves: dict[str, dict[str, dict[str, list]]] = {
-        k: {r: {m: [] for m in AUSE_METRICS} for r in M.REGIONS} for k in UNCERTAIN
+        k: {r: {m: [] for m in AUSE_METRICS} for r in M.REGIONS} for k in uncertain
     }
     teacher_keep: list[tuple[int, np.ndarray]] = []  # network-size teacher depth, for mode F
     m_factors: list[float] = []
@@ -133,24 +162,24 @@ def evaluate(
         rgb, part = to_network(model, s.image, s.partial_depth)
         with torch.random.fork_rng(devices=rng_devices):
             torch.manual_seed(cfg.seed * 1_000_003 + i)
-            outs = predict_network(model, rgb, part, COMPOSED)
+            outs = predict_network(model, rgb, part, COMPOSED, keep=False)
+            if kept:
+                more = predict_network(model, rgb, part, ("mean", "pdc"), keep=True)
+                outs.update({f"{k}_keep": more[k] for k in ("mean", "pdc")})
         up = {k: _resize_to(d[0, 0].float().cpu().numpy(), size) for k, (d, _) in outs.items()}
         unc = {
             k: _resize_to(u[0, 0].float().cpu().numpy(), size)
             for k, (_, u) in outs.items()
             if u is not None
         }
-        if model.config.model.keep_measured:  # the returns at the GT's size, as `predict` does
-            for k in COMPOSED:
-                up[k], u = keep_returns(up[k], unc.get(k), partial)
-                if u is not None:
-                    unc[k] = u
+        for k in ("mean_keep", "pdc_keep") if kept else ():  # the returns at the GT's size
+            up[k], unc[k] = keep_returns(up[k], unc[k], partial)
         up["ip_basic"] = ip_basic_extend(partial)
         teacher_keep.append((i, outs["teacher"][0][0, 0].float().cpu().numpy()))
         m_factors.append(M.scale_factor("M", up["teacher"], gt, partial, **_gt_range(cfg)))
         scaled = {}
         dist = M.distance_masks(gt, partial, **_gt_range(cfg))
-        for name, (src, mode) in METHODS.items():
+        for name, (src, mode) in methods.items():
             if mode == "F":
                 continue
             pred = up[src] * M.scale_factor(mode, up[src], gt, partial, **_gt_range(cfg))
@@ -159,13 +188,13 @@ def evaluate(
             far[name].append(M.score_masks(pred, gt, dist, cfg.min_depth, cfg.max_depth))
         mode_name = s.record.resampling or ""
         by_mode.setdefault(mode_name, []).append(scores[FULL][-1])
-        for name in UNCERTAIN:
+        for name in uncertain:
             _add_curves(
                 curves[name],
                 np.clip(scaled[name], cfg.min_depth, cfg.max_depth),
                 gt,
                 partial,
-                unc[METHODS[name][0]],
+                unc[methods[name][0]],
                 cfg,
                 seed=i,
             )
@@ -175,9 +204,9 @@ def evaluate(
                     Path(out_dir) / "panels" / f"sample_{i:05d}.png",
                     s.image,
                     partial,
-                    scaled[FULL],
+                    scaled[shown],
                     gt,
-                    unc["pdc"],
+                    unc[methods[shown][0]],
                     M.valid_gt(gt, **_gt_range(cfg)),
                 )
             )
@@ -206,7 +235,7 @@ def evaluate(
         for k in modes:
             table[f"{FULL} [{k}]"] = M.aggregate(by_mode[k])
     spars = {}
-    for name in UNCERTAIN:
+    for name in uncertain:
         spars[name] = {}
         for region in M.REGIONS:
             spars[name][region] = {}
@@ -221,7 +250,7 @@ def evaluate(
                     "ause": float(np.mean([r["ause"] for r in rows])),
                 }
                 table[name][region]["all"][f"ause_{metric}"] = spars[name][region][metric]["ause"]
-    scale_modes = {name: mode for name, (_, mode) in METHODS.items()}
+    scale_modes = {name: mode for name, (_, mode) in methods.items()}
     scale_modes.update({k: METHODS[FULL][1] for k in table if k not in scale_modes})
     comparisons = {
         f"{b} vs {a}": {
@@ -233,7 +262,7 @@ def evaluate(
             }
             for region in M.REGIONS
         }
-        for a, b in COMPARISONS
+        for a, b in COMPARISONS + (KEPT_COMPARISONS if kept else ())
     }
     return EvalResult(
         table,
@@ -379,6 +408,12 @@ def to_markdown(result: EvalResult, title: str = "LEAD evaluation") -> str:
     ]
     if result.resampling_modes:
         lines.append(f"Resampling modes: {', '.join(result.resampling_modes)}.")
+    if FULL_KEPT in result.table:
+        lines.append(
+            "STN, STN+PPG and STN+PPG+PDC are the paper's compositions; the rows '+keep' keep "
+            "the LiDAR's returns at every stage and in the output (`model.keep_measured`, not "
+            "in the paper): what `predict` returns for this model."
+        )
     for region in M.REGIONS:
         lines += ["", f"## Region: {REGION_TITLES[region]}", ""]
         lines.append(

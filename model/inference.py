@@ -121,9 +121,12 @@ def predict_network(
     rgb: torch.Tensor,
     partial: torch.Tensor,
     compositions: tuple[str, ...] = ("pdc",),
+    keep: bool | None = None,
 ) -> dict[str, tuple[torch.Tensor, torch.Tensor | None]]:
     """Network-size inference for a batch: {"teacher": (depth, None), composition: (depth,
-    uncertainty)} with (B, 1, h, w) tensors."""
+    uncertainty)} with (B, 1, h, w) tensors. keep: whether each generator stage keeps the
+    measured depth (`model.ppg.keep_measured`); None takes the config's `model.keep_measured`,
+    False is the paper's propagation."""
     for c in compositions:
         if c not in COMPOSITIONS:
             raise ModelError(f"composition must be one of {COMPOSITIONS}, got {c!r}")
@@ -141,7 +144,7 @@ def predict_network(
             lam=m.pdc_lambda,
             composition=c,
             mix_support=m.mix_support,
-            keep=m.keep_measured,
+            keep=m.keep_measured if keep is None else keep,
         )
         out[c] = (p.depth, p.uncertainty)
     return out

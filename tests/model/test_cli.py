@@ -83,6 +83,8 @@ def test_train_then_eval(ds, tmp_path, capsys):
         "STN",
         "STN+PPG",
         "STN+PPG+PDC",
+        "STN+PPG+keep",  # the tiny preset keeps the measured depth: what `predict` returns
+        "STN+PPG+PDC+keep",
         "IP-Basic",
         "MonoDepth2-P",
         "Teacher-M",
@@ -136,7 +138,17 @@ def test_train_then_eval(ds, tmp_path, capsys):
         "STN+PPG+PDC vs STN+PPG",
         "STN+PPG+PDC vs MonoDepth2-P",
         "STN+PPG+PDC vs IP-Basic",
+        "STN+PPG+PDC+keep vs STN+PPG+keep",
+        "STN+PPG+PDC+keep vs STN+PPG+PDC",
+        "STN+PPG+PDC+keep vs MonoDepth2-P",
+        "STN+PPG+PDC+keep vs IP-Basic",
     }
+    # The paper's rows and the kept ones are different compositions of one model.
+    assert (
+        table["STN+PPG+PDC+keep"]["all"]["all"]["rmse"]
+        != table["STN+PPG+PDC"]["all"]["all"]["rmse"]
+    )
+    assert "ause_rmse" in table["STN+PPG+PDC+keep"]["all"]["all"]
     step = comp["STN+PPG+PDC vs STN+PPG"]["all"]["rmse"]
     assert step["n_images"] == 2 and step["n_groups"] >= 1
     want = table["STN+PPG+PDC"]["all"]["all"]["rmse"] - table["STN+PPG"]["all"]["all"]["rmse"]

@@ -41,3 +41,19 @@ def test_predict_keeps_the_returns_at_the_image_size():
     assert (kept.uncertainty[on] == 0).all() and (kept.uncertainty[~on] > 0).any()
     free = predict(_model(False), image, partial, K)
     assert not np.allclose(free.depth[on], partial[on], rtol=1e-3)
+
+
+def test_predict_network_keeps_only_when_asked():
+    # keep=None follows the config; keep=False is the paper's propagation on the same model.
+    from model.inference import predict_network
+
+    model = _model(True)
+    g = torch.Generator().manual_seed(1)
+    rgb = torch.rand(1, 3, 64, 96, generator=g)
+    part = torch.zeros(1, 1, 64, 96)
+    part[:, :, 20:44:2, 30:66:3] = 20 + 60 * torch.rand(1, 1, 12, 12, generator=g)
+    on = part > 0
+    kept = predict_network(model, rgb, part, ("pdc",))["pdc"][0]
+    paper = predict_network(model, rgb, part, ("pdc",), keep=False)["pdc"][0]
+    assert torch.equal(kept[on], part[on])
+    assert not torch.allclose(paper[on], part[on], rtol=1e-3)
