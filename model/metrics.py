@@ -222,14 +222,16 @@ def score_image(
         raise ModelError(
             f"pred, gt and partial must share a shape, got {pred.shape}, {gt.shape}, {partial.shape}"
         )
-    pred = np.clip(pred, min_depth, max_depth)
-    out: dict[str, dict[str, dict[str, float] | None]] = {}
-    for region, mask in region_masks(gt, partial, min_depth, max_gt_depth).items():
-        out[region] = {}
-        for name, (lo, hi) in RANGE_BINS.items():
-            m = mask & (gt >= lo) & (gt < hi)
-            out[region][name] = depth_errors(pred[m], gt[m]) if m.any() else None
-    return out
+    return {
+        region: score_masks(
+            pred,
+            gt,
+            {name: mask & (gt >= lo) & (gt < hi) for name, (lo, hi) in RANGE_BINS.items()},
+            min_depth,
+            max_depth,
+        )
+        for region, mask in region_masks(gt, partial, min_depth, max_gt_depth).items()
+    }
 
 
 def aggregate(

@@ -6,7 +6,11 @@ from __future__ import annotations
 import sys
 from typing import Any
 
+import torch
+
 from model.config import TrainConfig, train_config
+from model.inference import LoadedModel
+from model.train import LeadModels
 
 MICRO_MODEL = {
     "encoder_width": 8,
@@ -33,6 +37,15 @@ def micro_config(teacher_steps: int = 4, generator_steps: int = 3, **over: Any) 
     for k, v in over.items():
         base[k] = {**base[k], **v} if isinstance(v, dict) and isinstance(base.get(k), dict) else v
     return train_config("tiny", base)
+
+
+def micro_model(keep_measured: bool = False) -> LoadedModel:
+    """An untrained `model.inference.LoadedModel` of `micro_config` (seeded: the same weights
+    whatever keep_measured, which adds no parameters)."""
+    torch.manual_seed(0)
+    cfg = micro_config(model={"keep_measured": keep_measured})
+    m = LeadModels(cfg).eval()
+    return LoadedModel(cfg, m.teacher, m.generator, m.pose, torch.device("cpu"), 0)
 
 
 def main(argv: list[str]) -> int:

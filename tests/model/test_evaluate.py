@@ -2,30 +2,19 @@
 
 from __future__ import annotations
 
-import torch
-
 from dataset.store import DatasetReader
 from model.config import eval_config
 from model.evaluate import FULL, FULL_KEPT, KEPT, evaluate
-from model.inference import LoadedModel
-from model.train import LeadModels
-from tests.model.helpers import micro_config
+from tests.model.helpers import micro_model
 from tests.model.synthetic import write_dataset
-
-
-def _model(keep: bool) -> LoadedModel:
-    torch.manual_seed(0)
-    cfg = micro_config(model={"keep_measured": keep})
-    m = LeadModels(cfg).eval()
-    return LoadedModel(cfg, m.teacher, m.generator, m.pose, torch.device("cpu"), 0)
 
 
 def test_kept_rows_only_for_a_model_that_keeps(tmp_path):
     write_dataset(tmp_path / "ds", [1], [2], frames=2)
     source = DatasetReader(tmp_path / "ds", "test")
     cfg = eval_config({"n_panels": 0, "n_bootstrap": 100})
-    paper = evaluate(_model(False), source, cfg)
-    kept = evaluate(_model(True), source, cfg)
+    paper = evaluate(micro_model(False), source, cfg)
+    kept = evaluate(micro_model(True), source, cfg)
     assert not set(KEPT) & set(paper.table)
     assert set(kept.table) == set(paper.table) | set(KEPT)
     # The kept rows sit after the full model's; they have uncertainty and comparisons.

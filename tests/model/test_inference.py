@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from model.inference import LoadedModel, keep_returns, predict
-from model.train import LeadModels
-from tests.model.helpers import micro_config
+from model.inference import keep_returns, predict
+from tests.model.helpers import micro_model
 
 
 def test_keep_returns_by_hand():
@@ -21,13 +20,6 @@ def test_keep_returns_by_hand():
     assert keep_returns(depth, None, partial)[1] is None
 
 
-def _model(keep: bool) -> LoadedModel:
-    torch.manual_seed(0)
-    cfg = micro_config(model={"keep_measured": keep})
-    m = LeadModels(cfg).eval()
-    return LoadedModel(cfg, m.teacher, m.generator, m.pose, torch.device("cpu"), 0)
-
-
 def test_predict_keeps_the_returns_at_the_image_size():
     # An image three times the network's 64x96, with a sparse scan the resize would blur.
     rng = np.random.default_rng(0)
@@ -36,10 +28,10 @@ def test_predict_keeps_the_returns_at_the_image_size():
     partial[60:130:2, 100:190:3] = rng.uniform(20, 80, (35, 30))
     K = np.array([[200.0, 0, 144], [0, 200.0, 96], [0, 0, 1]])
     on = partial > 0
-    kept = predict(_model(True), image, partial, K)
+    kept = predict(micro_model(True), image, partial, K)
     assert np.array_equal(kept.depth[on], partial[on])
     assert (kept.uncertainty[on] == 0).all() and (kept.uncertainty[~on] > 0).any()
-    free = predict(_model(False), image, partial, K)
+    free = predict(micro_model(False), image, partial, K)
     assert not np.allclose(free.depth[on], partial[on], rtol=1e-3)
 
 
@@ -47,7 +39,7 @@ def test_predict_network_keeps_only_when_asked():
     # keep=None follows the config; keep=False is the paper's propagation on the same model.
     from model.inference import predict_network
 
-    model = _model(True)
+    model = micro_model(True)
     g = torch.Generator().manual_seed(1)
     rgb = torch.rand(1, 3, 64, 96, generator=g)
     part = torch.zeros(1, 1, 64, 96)
