@@ -159,8 +159,9 @@ def keep_measured(depth: torch.Tensor, partial: torch.Tensor) -> torch.Tensor:
     preset) its stage-1 output differs from the measured depth it is given by more than 38 %
     (|log ratio| > 0.32) at a tenth of the measured pixels, the far returns down the street
     that carry most of the RMSE, and no loss on those pixels taught it better; nor did making it
-    predict a log-depth correction to D_i^m instead of a depth (tried with zeroed, small and
-    default output heads: its rows stayed within 0.05 m RMSE of Eq. (1) alone). A LiDAR extender
+    predict a log-depth correction to D_i^m instead of a depth (seed 0, the preset's 400
+    generator steps, zeroed, small and default output heads: its rows stayed within 0.05 m RMSE
+    of Eq. (1) alone; untried at the `paper` preset's length). A LiDAR extender
     has no reason to replace a return by a guess; keeping the returns at every stage also hands
     the next stage exact depth to propagate from. It applies to both generator compositions
     (the sample mean and Eq. 4), so the ablation compares them on equal terms; with it, Eq. 4's
