@@ -49,6 +49,12 @@ class ModelConfig(_Strict):
     # is passed on (not in the paper; see model.ppg.keep_measured). Training and test alike; at
     # test time the output keeps them at the image's size too (model.inference.keep_returns).
     keep_measured: bool = False
+    # The generator's decoder also takes the concatenated full-resolution RGB and depth features
+    # (the U-Net's input level) at its last stage: Monodepth2's decoder skips from 1/2 at best,
+    # so at full resolution it only upsamples. The added weights start at zero, so the
+    # generator still starts as the teacher (paper §3.2). Measured in the `cpu` preset's note:
+    # the gain is beyond the footprint, not inside it. Not in the paper.
+    generator_full_res_skip: bool = False
     disc_width: int = Field(32, ge=1)
 
     @model_validator(mode="after")
@@ -193,6 +199,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             # 15.12 / 14.50 m (STN: 20.18 / 17.49 m); delta1 outside fell on seed 0 (0.571 ->
             # 0.540; MonoDepth2-P 0.519). Off in "paper" (not in the paper).
             "keep_measured": True,
+            "generator_full_res_skip": True,  # see "cpu"
         },
         "data": {"height": 64, "width": 96, "batch_size": 4},
         # The teacher input crop (LossConfig.part_input_keep): on the simulated benchmark's
@@ -227,6 +234,13 @@ PRESETS: dict[str, dict[str, Any]] = {
             "pose_width": 16,
             **_RANGE,
             "keep_measured": True,  # see "tiny"
+            # ModelConfig.generator_full_res_skip: on the simulated benchmark (seed-0 teacher,
+            # the generator phase alone, held-out streets, ground truth to 500 m) STN+PPG's
+            # delta1 outside the input rose from 0.522 to 0.558 and over all valid ground truth
+            # from 0.558 to 0.589 (STN: 0.525 / 0.578), the step of the paper's ablation that
+            # failed without it; inside the footprint it stayed at 0.82 (STN: 0.97), so the gain
+            # is in the extension. Off in "paper" (not in the paper).
+            "generator_full_res_skip": True,
         },
         "data": {"height": 96, "width": 160, "batch_size": 6},
         "loss": {  # see "tiny"

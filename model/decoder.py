@@ -2,7 +2,9 @@
 
 For i = 4..0: 3x3 conv + ELU, nearest x2 upsampling (to the size of the skip, so any input size
 works, not only multiples of 32), concatenation with encoder skip i-1, 3x3 conv + ELU; at scales
-0..3 a 3x3 conv + sigmoid gives a disparity map at 1/2^s of the input size.
+0..3 a 3x3 conv + sigmoid gives a disparity map at 1/2^s of the input size. With `full_skip`
+channels the last stage (i = 0) also concatenates a full-resolution feature map, the input level
+of a U-Net, which Monodepth2's decoder has no skip from.
 """
 
 from __future__ import annotations
@@ -39,15 +41,17 @@ class DepthDecoder(nn.Module):
         scales: tuple[int, ...] = (0, 1, 2, 3),
         num_ch_dec: tuple[int, ...] = DEFAULT_DECODER_CHANNELS,
         init_disp: float | None = None,
+        full_skip: int = 0,
     ) -> None:
         super().__init__()
         self.scales = tuple(scales)
+        self.full_skip = int(full_skip)
         self.up0 = nn.ModuleList()
         self.up1 = nn.ModuleList()
         for i in range(4, -1, -1):
             cin = num_ch_enc[-1] if i == 4 else num_ch_dec[i + 1]
             self.up0.append(ConvBlock(cin, num_ch_dec[i]))
-            skip = num_ch_enc[i - 1] if i > 0 else 0
+            skip = num_ch_enc[i - 1] if i > 0 else self.full_skip
             self.up1.append(ConvBlock(num_ch_dec[i] + skip, num_ch_dec[i]))
         self.dispconv = nn.ModuleDict(
             {
@@ -64,9 +68,18 @@ class DepthDecoder(nn.Module):
                 nn.init.constant_(head[1].bias, math.log(p / (1 - p)))
 
     def forward(
-        self, features: list[torch.Tensor], out_size: tuple[int, int]
+        self,
+        features: list[torch.Tensor],
+        out_size: tuple[int, int],
+        full: torch.Tensor | None = None,
     ) -> dict[int, torch.Tensor]:
-        """features: encoder outputs; out_size: (H, W) of the network input."""
+        """features: encoder outputs; out_size: (H, W) of the network input; full: the
+        (B, full_skip, H, W) full-resolution features (required with full_skip, else unused)."""
+        if self.full_skip and (full is None or full.shape[1] != self.full_skip):
+            got = None if full is None else tuple(full.shape)
+            raise ValueError(
+                f"the decoder takes ({self.full_skip}, H, W) full-res features, got {got}"
+            )
         outputs: dict[int, torch.Tensor] = {}
         x = features[-1]
         for k, i in enumerate(range(4, -1, -1)):
@@ -75,6 +88,8 @@ class DepthDecoder(nn.Module):
             x = F.interpolate(x, size=tuple(size), mode="nearest")
             if i > 0:
                 x = torch.cat([x, features[i - 1]], dim=1)
+            elif self.full_skip:
+                x = torch.cat([x, full], dim=1)
             x = self.up1[k](x)
             if i in self.scales:
                 outputs[i] = torch.sigmoid(self.dispconv[str(i)](x))

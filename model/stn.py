@@ -65,7 +65,8 @@ class DepthNet(nn.Module):
     {scale s: depth (B, 1, H/2^s, W/2^s) metres in [min_depth, max_depth]}.
     `dropout` > 0 drops input features with F.dropout(training=True) whatever the module mode:
     the generator's noise, kept on at test time for sampling (paper §3.3, "While testing, we
-    still enable the function of dropping out").
+    still enable the function of dropping out"). `full_res_skip` also feeds those (dropped-out)
+    features to the decoder's full-resolution stage (`DepthDecoder` full_skip).
     """
 
     def __init__(
@@ -79,6 +80,7 @@ class DepthNet(nn.Module):
         max_depth: float = 100.0,
         dropout: float = 0.0,
         init_depth: float | None = None,
+        full_res_skip: bool = False,
     ) -> None:
         super().__init__()
         self.min_depth, self.max_depth, self.dropout = (
@@ -95,7 +97,11 @@ class DepthNet(nn.Module):
             else float(depth_to_disp(torch.tensor(init_depth), min_depth, max_depth))
         )
         self.decoder = DepthDecoder(
-            self.encoder.num_ch_enc, scales=scales, num_ch_dec=decoder_channels, init_disp=init_disp
+            self.encoder.num_ch_enc,
+            scales=scales,
+            num_ch_dec=decoder_channels,
+            init_disp=init_disp,
+            full_skip=2 * stem_channels if full_res_skip else 0,
         )
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict[int, torch.Tensor]:
@@ -108,5 +114,6 @@ class DepthNet(nn.Module):
         )
         if self.dropout > 0:
             feats = F.dropout(feats, p=self.dropout, training=True)
-        disps = self.decoder(self.encoder(feats), out_size=tuple(rgb.shape[-2:]))
+        full = feats if self.decoder.full_skip else None
+        disps = self.decoder(self.encoder(feats), out_size=tuple(rgb.shape[-2:]), full=full)
         return {s: disp_to_depth(d, self.min_depth, self.max_depth) for s, d in disps.items()}

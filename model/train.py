@@ -87,6 +87,7 @@ GENERATOR_PHASE_KEYS = frozenset(
         "model.pdc_lambda",
         "model.mix_support",
         "model.keep_measured",
+        "model.generator_full_res_skip",
         "model.disc_width",
         "loss.gen_part_input_keep",
         "loss.w_peg",
@@ -119,7 +120,9 @@ class LeadModels(nn.Module):
             "init_depth": m.init_depth,
         }
         self.teacher = DepthNet(**common, dropout=0.0)
-        self.generator = DepthNet(**common, dropout=m.dropout)
+        self.generator = DepthNet(
+            **common, dropout=m.dropout, full_res_skip=m.generator_full_res_skip
+        )
         self.pose = PoseNet(
             m.pose_layers, width=m.pose_width, translation_scale=m.pose_translation_scale
         )
@@ -632,8 +635,18 @@ def train(
 
 def _start_generator(models: LeadModels) -> None:
     """§3.2: the generator "shares the encoder and decoder structure and initialize[s] with the
-    weight of teacher network"."""
-    models.generator.load_state_dict(models.teacher.state_dict())
+    weight of teacher network". With `model.generator_full_res_skip` the decoder's last
+    convolution has more input channels than the teacher's: the teacher's weights fill the
+    channels they share and the full-resolution features' weights start at zero, so the
+    generator's first output is still the teacher's."""
+    state = dict(models.teacher.state_dict())
+    own = models.generator.state_dict()
+    for key, w in state.items():
+        if own[key].shape != w.shape:  # the decoder's full-res stage: (out, in + full_skip, 3, 3)
+            grown = torch.zeros_like(own[key])
+            grown[:, : w.shape[1]] = w
+            state[key] = grown
+    models.generator.load_state_dict(state)
 
 
 def _step(models, opts, batch, cfg, dist, phase, step, T_steps, G_steps) -> dict[str, float]:

@@ -167,6 +167,27 @@ def test_generator_partial_loss_scores_the_measurements_hidden_from_its_input():
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in models.generator.parameters())
 
 
+def test_generator_with_the_full_res_skip_starts_as_the_teacher_and_trains_the_skip():
+    from model.train import _start_generator
+
+    torch.manual_seed(0)
+    cfg = micro_config(model={"dropout": 0.0, "generator_full_res_skip": True})
+    models, batch = LeadModels(cfg), _batch(cfg)
+    models.eval()
+    rgb, part = batch.frames[:, 1], batch.partial
+    with torch.no_grad():
+        teacher = models.teacher(rgb, part)[0]
+        assert not torch.allclose(models.generator(rgb, part)[0], teacher)
+        _start_generator(models)
+        assert torch.allclose(models.generator(rgb, part)[0], teacher, rtol=1e-6, atol=0)
+    w = models.generator.decoder.up1[-1].conv.weight
+    n = models.teacher.decoder.up1[-1].conv.weight.shape[1]
+    assert w.shape[1] == n + 2 * cfg.model.stem_channels and not w[:, n:].any()
+    loss, _, _ = generator_losses(models, batch, cfg)
+    loss.backward()
+    assert w.grad[:, n:].abs().sum() > 0  # the zero weights are trained from the first step
+
+
 def test_train_writes_checkpoints_that_load_with_weights_only(tmp_path):
     cfg = micro_config(teacher_steps=2, generator_steps=2)
     seen = []
