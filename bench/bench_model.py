@@ -39,9 +39,9 @@ def main() -> int:
         LeadModels,
         Optimisers,
         _autocast,
-        _start_generator,
         _step,
         setup_distributed,
+        start_generator,
     )
     from tests.model.synthetic import SynthSource
 
@@ -69,7 +69,7 @@ def main() -> int:
     t_teacher = _time(
         lambda: _step(models, opts, batch, cfg, dist, "teacher", 0, T, 1), args.steps, sync
     )
-    _start_generator(models)
+    start_generator(models)
     t_gen = _time(
         lambda: _step(models, opts, batch, cfg, dist, "generator", T, T, 1), args.steps, sync
     )

@@ -609,7 +609,7 @@ def train(
             batch = batch.to(dist.device, non_blocking=True)
             phase = "teacher" if step < T_steps else "generator"
             if phase == "generator" and step == T_steps:
-                _start_generator(models)
+                start_generator(models)
             losses = _step(models, opts, batch, cfg, dist, phase, step, T_steps, G_steps)
             step += 1
             if logger is not None and (step % cfg.log_every == 0 or step == end):
@@ -633,7 +633,7 @@ def train(
             torch.distributed.destroy_process_group()
 
 
-def _start_generator(models: LeadModels) -> None:
+def start_generator(models: LeadModels) -> None:
     """§3.2: the generator "shares the encoder and decoder structure and initialize[s] with the
     weight of teacher network". With `model.generator_full_res_skip` the decoder's last
     convolution has more input channels than the teacher's: the teacher's weights fill the

@@ -25,6 +25,7 @@ from model.train import (
     latest_checkpoint,
     load_state,
     load_teacher,
+    start_generator,
     teacher_losses,
     train,
 )
@@ -84,7 +85,7 @@ def test_generator_loss_falls_when_overfitting_one_batch():
     models, batch = LeadModels(cfg), _batch(cfg)
     models.teacher.eval()
     models.pose.eval()
-    models.generator.load_state_dict(models.teacher.state_dict())
+    start_generator(models)
     # 1e-3: at 2e-3 Adam overshoots the log-depth pseudo loss after ~10 steps on one batch.
     g_opt = torch.optim.Adam(models.generator.parameters(), lr=1e-3)
     d_opt = torch.optim.Adam(models.discs.parameters(), lr=1e-4)
@@ -168,8 +169,6 @@ def test_generator_partial_loss_scores_the_measurements_hidden_from_its_input():
 
 
 def test_generator_with_the_full_res_skip_starts_as_the_teacher_and_trains_the_skip():
-    from model.train import _start_generator
-
     torch.manual_seed(0)
     cfg = micro_config(model={"dropout": 0.0, "generator_full_res_skip": True})
     models, batch = LeadModels(cfg), _batch(cfg)
@@ -178,7 +177,7 @@ def test_generator_with_the_full_res_skip_starts_as_the_teacher_and_trains_the_s
     with torch.no_grad():
         teacher = models.teacher(rgb, part)[0]
         assert not torch.allclose(models.generator(rgb, part)[0], teacher)
-        _start_generator(models)
+        start_generator(models)
         assert torch.allclose(models.generator(rgb, part)[0], teacher, rtol=1e-6, atol=0)
     w = models.generator.decoder.up1[-1].conv.weight
     n = models.teacher.decoder.up1[-1].conv.weight.shape[1]
