@@ -52,8 +52,8 @@ class ModelConfig(_Strict):
     # The generator's decoder also takes the concatenated full-resolution RGB and depth features
     # (the U-Net's input level) at its last stage: Monodepth2's decoder skips from 1/2 at best,
     # so at full resolution it only upsamples. The added weights start at zero, so the
-    # generator still starts as the teacher (paper §3.2). Measured in the `cpu` preset's note:
-    # the gain is beyond the footprint, not inside it. Not in the paper.
+    # generator still starts as the teacher (paper §3.2). The gain is beyond the footprint, not
+    # inside it (measured: see the `cpu` preset). Not in the paper.
     generator_full_res_skip: bool = False
     disc_width: int = Field(32, ge=1)
 

@@ -74,7 +74,7 @@ class DepthDecoder(nn.Module):
         full: torch.Tensor | None = None,
     ) -> dict[int, torch.Tensor]:
         """features: encoder outputs; out_size: (H, W) of the network input; full: the
-        (B, full_skip, H, W) full-resolution features (required with full_skip, else unused)."""
+        (B, full_skip, H, W) full-resolution features (required with full_skip, else ignored)."""
         if self.full_skip and (full is None or full.shape[1] != self.full_skip):
             got = None if full is None else tuple(full.shape)
             raise ValueError(

@@ -114,6 +114,5 @@ class DepthNet(nn.Module):
         )
         if self.dropout > 0:
             feats = F.dropout(feats, p=self.dropout, training=True)
-        full = feats if self.decoder.full_skip else None
-        disps = self.decoder(self.encoder(feats), out_size=tuple(rgb.shape[-2:]), full=full)
+        disps = self.decoder(self.encoder(feats), out_size=tuple(rgb.shape[-2:]), full=feats)
         return {s: disp_to_depth(d, self.min_depth, self.max_depth) for s, d in disps.items()}
