@@ -44,7 +44,8 @@ class ModelConfig(_Strict):
         5, ge=1
     )  # PDC samples per stage (§3.4: "we run the generator for 5 times")
     pdc_lambda: float = Field(1.0, ge=0)  # PDC weight of the partial depth (Eq. 4; not stated)
-    mix_support: Literal["overlap", "crop"] = "overlap"  # median support in Eq. (1), see model.ppg
+    # The median support of Eq. (1)'s ratio (model.ppg.median_ratio_mix).
+    mix_support: Literal["overlap", "crop", "measured"] = "overlap"
     # Each stage's depth keeps the measured depth where the partial depth has a return, before it
     # is passed on (not in the paper; see model.ppg.keep_measured). Training and test alike; at
     # test time the output keeps them at the image's size too (model.inference.keep_returns).

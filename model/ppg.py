@@ -110,8 +110,14 @@ def offsets(boxes: torch.Tensor, dtype=torch.float32, device=None) -> torch.Tens
     return boxes[:, [1, 0]].to(dtype=dtype, device=device)
 
 
+MIX_SUPPORTS = ("overlap", "crop", "measured")
+
+
 def median_ratio_mix(
-    previous: torch.Tensor, blur: torch.Tensor, support: str = "overlap"
+    previous: torch.Tensor,
+    blur: torch.Tensor,
+    support: str = "overlap",
+    measured: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Paper Eq. (1):
 
@@ -128,13 +134,24 @@ def median_ratio_mix(
     exactly as the paper's pseudo-depth scale does (Eq. s = median(D_part > 0) /
     median(D_t sgn(D_part))), and is the reading under which a teacher with the right relative
     depth is rescaled exactly. If D_{i-1} has no positive pixel the ratio is 1.
+
+    "measured" (not the paper's) takes both medians over the measured pixels of this stage's
+    crop, `measured` ((B, 1, h, w) metres, 0 = none): every stage then scales the teacher by
+    the partial depth's own factor (`teacher_scale`), so a generator's bias in D_{i-1} is not
+    carried into the next stage's ring. At stage 1 (D_0 is the partial depth) it equals
+    "overlap"; without a measured pixel the ratio is 1.
     """
-    if support not in ("overlap", "crop"):
-        raise ValueError(f"median support must be 'overlap' or 'crop', got {support!r}")
+    if support not in MIX_SUPPORTS:
+        raise ValueError(f"median support must be one of {MIX_SUPPORTS}, got {support!r}")
     prev_on = previous > 0
-    num = masked_median(previous, prev_on)
-    teacher_on = prev_on if support == "overlap" else blur > 0
-    den = masked_median(blur, teacher_on)
+    if support == "measured":
+        if measured is None:
+            raise ValueError("median support 'measured' needs the measured depth of the crop")
+        on = measured > 0
+        num, den = masked_median(measured, on), masked_median(blur, on)
+    else:
+        num = masked_median(previous, prev_on)
+        den = masked_median(blur, prev_on if support == "overlap" else blur > 0)
     ratio = torch.where(torch.isfinite(num / den), num / den, torch.ones_like(num))
     scaled = ratio.view(-1, 1, 1, 1) * blur
     sgn = prev_on.to(blur.dtype)
@@ -271,11 +288,12 @@ def propagate(
     stages, unc = [], None
     for i in range(1, n_stages + 1):
         prev_pad = pad_into(prev, boxes[i - 1], boxes[i])
-        _, mixed = median_ratio_mix(prev_pad, crop(teacher_depth, boxes[i]), mix_support)
+        part_i = crop(partial, boxes[i])
+        _, mixed = median_ratio_mix(prev_pad, crop(teacher_depth, boxes[i]), mix_support, part_i)
         if composition == "stn":
             prev = mixed
         else:
-            rgb_i, part_i = crop(rgb, boxes[i]), crop(partial, boxes[i])
+            rgb_i = crop(rgb, boxes[i])
             b = rgb_i.shape[0]
             # One batched call draws n_samples independent dropout masks per image.
             out = generator(rgb_i.repeat(n_samples, 1, 1, 1), mixed.repeat(n_samples, 1, 1, 1))[0]

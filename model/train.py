@@ -299,7 +299,9 @@ def generator_losses(
     for i in range(1, mc.n_stages + 1):
         b = boxes[i]
         prev_pad = pad_into(prev, boxes[i - 1], b)
-        _, mixed = median_ratio_mix(prev_pad, crop(teacher_in, b), mc.mix_support)
+        _, mixed = median_ratio_mix(
+            prev_pad, crop(teacher_in, b), mc.mix_support, crop(partial_in, b)
+        )
         d_i = models.generator(crop(rgb_aug, b), mixed)[0]
         off = offsets(b, device=rgb.device)
         with torch.autocast(d_i.device.type, enabled=False):

@@ -48,6 +48,29 @@ def test_eq1_mixing_literal_crop_median():
     assert torch.equal(mixed, _t([[20, 20, 20, 20], [20, 10, 20, 30], [20, 20, 20, 20]]))
 
 
+def test_eq1_measured_median_ignores_a_biased_previous_stage():
+    # D_{i-1} (a generator's output) is 10 % low on the measured pixel and elsewhere; the
+    # "measured" support scales the teacher by the return alone: 22 / 11 = 2, not 19.8 / 10.
+    measured = _t([[0, 0, 0, 0], [0, 0, 22, 0], [0, 0, 0, 0]])
+    blur = _t([[4, 4, 4, 4], [4, 5, 11, 15], [4, 4, 4, 4]])
+    scaled, mixed = median_ratio_mix(0.9 * 2 * blur * (PREV > 0), blur, "measured", measured)
+    assert torch.allclose(scaled, 2 * blur)
+    assert torch.allclose(mixed[PREV == 0], 2 * blur[PREV == 0])
+    assert torch.allclose(mixed[PREV > 0], 1.8 * blur[PREV > 0])  # D_{i-1} itself is kept
+    with pytest.raises(ValueError, match="needs the measured depth"):
+        median_ratio_mix(PREV, BLUR, "measured")
+    # Without a return in the crop the ratio is 1.
+    scaled, _ = median_ratio_mix(PREV, BLUR, "measured", torch.zeros_like(BLUR))
+    assert torch.equal(scaled, BLUR)
+
+
+def test_eq1_measured_median_is_overlap_at_stage_one():
+    # D_0 is the partial depth itself, so both supports give the same mix.
+    a = median_ratio_mix(PREV, BLUR, "overlap")
+    b = median_ratio_mix(PREV, BLUR, "measured", PREV)
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+
+
 def test_eq1_without_previous_depth_keeps_the_teacher():
     scaled, mixed = median_ratio_mix(torch.zeros_like(BLUR), BLUR)
     assert torch.equal(scaled, BLUR) and torch.equal(mixed, BLUR)
@@ -161,6 +184,21 @@ def test_stn_propagation_rescales_a_teacher_with_the_right_relative_depth_exactl
     p = propagate(None, torch.rand(1, 3, 64, 96), partial, truth / 2, composition="stn")
     assert torch.allclose(p.depth, truth, rtol=1e-5)
     assert p.uncertainty is None and len(p.stages) == 5
+
+
+def test_measured_support_propagation_rescales_a_wrong_teacher_exactly():
+    truth = 5.0 + torch.rand(1, 1, 64, 96) * 50
+    partial = torch.zeros_like(truth)
+    partial[..., 24:40:2, 36:60:3] = truth[..., 24:40:2, 36:60:3]
+    p = propagate(
+        None,
+        torch.rand(1, 3, 64, 96),
+        partial,
+        truth / 3,
+        composition="stn",
+        mix_support="measured",
+    )
+    assert torch.allclose(p.depth, truth, rtol=1e-5)
 
 
 def test_pdc_propagation_shapes_per_stage():

@@ -147,6 +147,25 @@ def test_generator_stages_pass_on_the_measured_depth_with_keep_measured():
     assert torch.equal(kept[~on], free[~on])  # only the measured pixels change
 
 
+def test_generator_measured_mix_support_changes_only_the_later_stages():
+    torch.manual_seed(0)
+    cfgs = {
+        sup: micro_config(
+            model={"dropout": 0.0, "mix_support": sup}, loss={"gen_part_input_keep": None}
+        )
+        for sup in ("overlap", "measured")
+    }
+    models, batch = LeadModels(cfgs["overlap"]), _batch(cfgs["overlap"])
+    models.eval()
+    with torch.no_grad():
+        out = {sup: generator_losses(models, batch, cfg) for sup, cfg in cfgs.items()}
+    (_, a, pa), (_, b, pb) = out["overlap"], out["measured"]
+    # Stage 1 mixes with D_0, the partial depth itself: the same fake for both supports.
+    assert torch.equal(pa[0][2], pb[0][2])
+    assert all(map(torch.isfinite, (torch.tensor(b["photo"]), torch.tensor(b["pseudo"]))))
+    assert b["pseudo"] != pytest.approx(a["pseudo"], rel=1e-6)
+
+
 def test_generator_partial_loss_scores_the_measurements_hidden_from_its_input():
     torch.manual_seed(0)
     off = micro_config(

@@ -1,0 +1,138 @@
+"""How a trained generator's stages move the scale: per PPG stage, Eq. (1)'s ratio and the
+generator's output against the teacher scaled by the partial depth.
+
+    .venv/bin/python bench/bench_stages.py RUN/model.pt DS [--captures s11,s12,s13] [--stride 6]
+
+For every scored test frame (of the listed captures, every --stride-th) the propagation of
+`model.ppg.propagate` with the model's own settings (PDC composition, `keep_measured` as
+configured) is rerun stage by stage, and per stage i the per-frame medians are taken of:
+
+- ratio/s: Eq. (1)'s "overlap" ratio median(D_{i-1} > 0) / median(D_i^b over D_{i-1} > 0)
+  divided by s, the teacher scale from the partial depth (`model.ppg.teacher_scale`): 1 when
+  the previous stage kept the partial depth's scale;
+- out/sDt crop, out/sDt new: D_i / (s D_t) over the stage crop and over its ring that is new
+  at this stage (no D_{i-1} there): the generator's drift from the scaled teacher it is trained
+  towards (L_pseudo);
+- out/in old: D_i / D_i^m where D_{i-1} is defined: how much the stage changes what it was given;
+- out/meas and within 25 %: D_i against the measured depth on the returns in the crop.
+
+The table prints the median over frames of each per-frame median. Network resolution; no
+ground truth is used. This is the measurement behind the README's paragraph on the per-stage
+scale (seed-2 runs of the `cpu` preset).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+COLUMNS = ("ratio/s", "out/sDt crop", "out/sDt new", "out/in old", "out/meas", "within 25 %")
+
+
+def stage_rows(model, rgb, part) -> list[dict[str, float]]:
+    """One frame (network-size tensors, batch 1) -> per stage the per-frame medians."""
+    import torch
+
+    from model.pdc import pdc_select
+    from model.ppg import (
+        crop,
+        keep_measured,
+        masked_median,
+        median_ratio_mix,
+        pad_into,
+        stage_boxes,
+        teacher_scale,
+    )
+
+    mc = model.config.model
+    teacher = model.teacher(rgb, part)[0]
+    s = float(teacher_scale(teacher, part)[0])
+    boxes = stage_boxes(part > 0, mc.n_stages)
+    prev = crop(part, boxes[0])
+    rows = []
+
+    def med(x: torch.Tensor) -> float:
+        return float(x.log().median().exp()) if x.numel() else math.nan
+
+    for i in range(1, mc.n_stages + 1):
+        b = boxes[i]
+        prev_pad = pad_into(prev, boxes[i - 1], b)
+        blur, rgb_i, part_i = crop(teacher, b), crop(rgb, b), crop(part, b)
+        old = prev_pad > 0
+        ratio = masked_median(prev_pad, old) / masked_median(blur, old)
+        _, mixed = median_ratio_mix(prev_pad, blur, mc.mix_support, part_i)
+        n = mc.n_samples
+        out = model.generator(rgb_i.repeat(n, 1, 1, 1), mixed.repeat(n, 1, 1, 1))[0]
+        d = pdc_select(out.view(n, 1, *out.shape[1:]), prev_pad, part_i, mc.pdc_lambda)
+        meas = part_i > 0
+        rel = (d / (s * blur))[0, 0]
+        err = (d[meas] / part_i[meas]).log().abs()
+        rows.append(
+            {
+                "ratio/s": float(ratio[0]) / s,
+                "out/sDt crop": med(rel.flatten()),
+                "out/sDt new": med(rel[~old[0, 0]]),
+                "out/in old": med((d / mixed)[old]),
+                "out/meas": med(d[meas] / part_i[meas]),
+                "within 25 %": float((err < math.log(1.25)).float().mean())
+                if err.numel()
+                else math.nan,
+            }
+        )
+        prev = keep_measured(d, part_i) if mc.keep_measured else d
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--captures", default="s11,s12,s13", help="source captures to score")
+    ap.add_argument("--stride", type=int, default=6, help="every k-th frame (near-duplicates)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    import torch
+
+    from dataset.store import DatasetReader
+    from model.data import SubsetSource
+    from model.inference import load_checkpoint, to_network
+
+    torch.set_num_threads(args.threads)
+    model = load_checkpoint(args.checkpoint)
+    reader = DatasetReader(args.dataset, args.split)
+    caps = {c for c in args.captures.split(",") if c}
+    keep = [i for i, r in enumerate(reader.records) if not caps or r.source.capture in caps]
+    source = SubsetSource(reader, keep[:: args.stride])
+    if len(source) == 0:
+        raise SystemExit(f"bench_stages: no {args.split} frame of captures {sorted(caps)}")
+    frames = []
+    with torch.no_grad():
+        for j in range(len(source)):
+            sample = source.sample(j)
+            rgb, part = to_network(model, sample.image, sample.partial_depth)
+            torch.manual_seed(args.seed * 1_000_003 + j)
+            frames.append(stage_rows(model, rgb, part))
+    mc = model.config.model
+    print(
+        f"{args.checkpoint}: {len(frames)} frames, mix_support {mc.mix_support}, "
+        f"keep_measured {mc.keep_measured}, PDC of {mc.n_samples} samples"
+    )
+    print("stage " + "".join(f"{c:>14}" for c in COLUMNS))
+    for i in range(mc.n_stages):
+        vals = [np.nanmedian([f[i][c] for f in frames]) for c in COLUMNS]
+        print(f"{i + 1:5d} " + "".join(f"{v:14.3f}" for v in vals))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
