@@ -7,12 +7,13 @@ For every scored test frame (of the listed captures, every --stride-th) the prop
 `model.ppg.propagate` with the model's own settings (PDC composition, `keep_measured` as
 configured) is rerun stage by stage, and per stage i the per-frame medians are taken of:
 
-- ratio/s: Eq. (1)'s "overlap" ratio median(D_{i-1} > 0) / median(D_i^b over D_{i-1} > 0)
+- overlap/s: Eq. (1)'s "overlap" ratio median(D_{i-1} > 0) / median(D_i^b over D_{i-1} > 0)
   divided by s, the teacher scale from the partial depth (`model.ppg.teacher_scale`): 1 when
-  the previous stage kept the partial depth's scale;
-- out/sDt crop, out/sDt new: D_i / (s D_t) over the stage crop and over its ring that is new
-  at this stage (no D_{i-1} there): the generator's drift from the scaled teacher it is trained
-  towards (L_pseudo);
+  the previous stage kept the partial depth's scale; used/s: the ratio the model's own
+  `mix_support` applied (1 at every stage for "measured");
+- out/sDt crop, out/sDt new: D_i / (s D_t) over the stage crop and over the pixels with no
+  D_{i-1} (the ring new at this stage; at stage 1 also box 0's pixels without a return): the
+  generator's drift from the scaled teacher it is trained towards (L_pseudo);
 - out/in old: D_i / D_i^m where D_{i-1} is defined: how much the stage changes what it was given;
 - out/meas and within 25 %: D_i against the measured depth on the returns in the crop.
 
@@ -33,7 +34,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-COLUMNS = ("ratio/s", "out/sDt crop", "out/sDt new", "out/in old", "out/meas", "within 25 %")
+COLUMNS = (
+    "overlap/s",
+    "used/s",
+    "out/sDt crop",
+    "out/sDt new",
+    "out/in old",
+    "out/meas",
+    "within 25 %",
+)
 
 
 def stage_rows(model, rgb, part) -> list[dict[str, float]]:
@@ -59,7 +68,8 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
     rows = []
 
     def med(x: torch.Tensor) -> float:
-        return float(x.log().median().exp()) if x.numel() else math.nan
+        # The two middle values averaged, as `masked_median` does.
+        return float(x.log().float().quantile(0.5).exp()) if x.numel() else math.nan
 
     for i in range(1, mc.n_stages + 1):
         b = boxes[i]
@@ -67,7 +77,7 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
         blur, rgb_i, part_i = crop(teacher, b), crop(rgb, b), crop(part, b)
         old = prev_pad > 0
         ratio = masked_median(prev_pad, old) / masked_median(blur, old)
-        _, mixed = median_ratio_mix(prev_pad, blur, mc.mix_support, part_i)
+        scaled, mixed = median_ratio_mix(prev_pad, blur, mc.mix_support, part_i)
         n = mc.n_samples
         out = model.generator(rgb_i.repeat(n, 1, 1, 1), mixed.repeat(n, 1, 1, 1))[0]
         d = pdc_select(out.view(n, 1, *out.shape[1:]), prev_pad, part_i, mc.pdc_lambda)
@@ -76,7 +86,8 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
         err = (d[meas] / part_i[meas]).log().abs()
         rows.append(
             {
-                "ratio/s": float(ratio[0]) / s,
+                "overlap/s": float(ratio[0]) / s,
+                "used/s": med((scaled / blur).flatten()) / s,
                 "out/sDt crop": med(rel.flatten()),
                 "out/sDt new": med(rel[~old[0, 0]]),
                 "out/in old": med((d / mixed)[old]),
@@ -100,6 +111,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    if args.stride < 1:
+        raise SystemExit(f"bench_stages: --stride must be >= 1, got {args.stride}")
 
     import torch
 

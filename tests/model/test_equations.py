@@ -64,13 +64,6 @@ def test_eq1_measured_median_ignores_a_biased_previous_stage():
     assert torch.equal(scaled, BLUR)
 
 
-def test_eq1_measured_median_is_overlap_at_stage_one():
-    # D_0 is the partial depth itself, so both supports give the same mix.
-    a = median_ratio_mix(PREV, BLUR, "overlap")
-    b = median_ratio_mix(PREV, BLUR, "measured", PREV)
-    assert all(torch.equal(x, y) for x, y in zip(a, b))
-
-
 def test_eq1_without_previous_depth_keeps_the_teacher():
     scaled, mixed = median_ratio_mix(torch.zeros_like(BLUR), BLUR)
     assert torch.equal(scaled, BLUR) and torch.equal(mixed, BLUR)
@@ -186,19 +179,50 @@ def test_stn_propagation_rescales_a_teacher_with_the_right_relative_depth_exactl
     assert p.uncertainty is None and len(p.stages) == 5
 
 
-def test_measured_support_propagation_rescales_a_wrong_teacher_exactly():
+def _biased(rgb, depth):
+    """A stand-in generator that returns its input 10 % short."""
+    return (0.9 * depth,)
+
+
+def _new_ring(p, i: int) -> torch.Tensor:
+    """Stage i's pixels (in its crop) that no earlier stage covered."""
+    inner = relative_boxes(p.boxes[i - 1], p.boxes[i])[0]
+    ring = torch.ones_like(p.stages[i - 1], dtype=torch.bool)
+    y, x, h, w = (int(v) for v in inner)
+    ring[..., y : y + h, x : x + w] = False
+    return ring
+
+
+def test_measured_support_keeps_a_biased_stage_out_of_the_next_ring():
+    # The teacher is a third of the truth and the returns are the truth, so s = 3. A generator
+    # 10 % short: "overlap" carries its bias into stage 2's ring through Eq. (1)'s ratio (0.81
+    # of the truth after stage 2's own 0.9), "measured" scales by the returns (0.9 of it).
     truth = 5.0 + torch.rand(1, 1, 64, 96) * 50
     partial = torch.zeros_like(truth)
     partial[..., 24:40:2, 36:60:3] = truth[..., 24:40:2, 36:60:3]
-    p = propagate(
-        None,
-        torch.rand(1, 3, 64, 96),
-        partial,
-        truth / 3,
-        composition="stn",
-        mix_support="measured",
-    )
-    assert torch.allclose(p.depth, truth, rtol=1e-5)
+    rgb = torch.rand(1, 3, 64, 96)
+    runs = {
+        sup: propagate(
+            _biased,
+            rgb,
+            partial,
+            truth / 3,
+            n_stages=3,
+            n_samples=2,
+            composition="mean",
+            mix_support=sup,
+        )
+        for sup in ("overlap", "measured")
+    }
+    # Stage 1 mixes with D_0, the partial depth itself: the same for both supports.
+    assert torch.equal(runs["overlap"].stages[0], runs["measured"].stages[0])
+    ring = _new_ring(runs["measured"], 2)
+    want = crop(truth, runs["measured"].boxes[2])[ring]
+    assert torch.allclose(runs["measured"].stages[1][ring], 0.9 * want, rtol=1e-5)
+    assert torch.allclose(runs["overlap"].stages[1][ring], 0.81 * want, rtol=1e-5)
+    # Eq. (1) alone ("stn") rescales a wrong teacher exactly with either support.
+    stn = propagate(None, rgb, partial, truth / 3, composition="stn", mix_support="measured")
+    assert torch.allclose(stn.depth, truth, rtol=1e-5)
 
 
 def test_pdc_propagation_shapes_per_stage():

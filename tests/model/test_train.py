@@ -4,6 +4,7 @@ and a run killed after a checkpoint resumes to exactly the uninterrupted result.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -148,21 +149,25 @@ def test_generator_stages_pass_on_the_measured_depth_with_keep_measured():
 
 
 def test_generator_measured_mix_support_changes_only_the_later_stages():
-    torch.manual_seed(0)
+    # With the input crop on (as in the presets), so the measured depth must be the cropped
+    # input's: the whole partial depth would change stage 1's mix too.
     cfgs = {
         sup: micro_config(
-            model={"dropout": 0.0, "mix_support": sup}, loss={"gen_part_input_keep": None}
+            model={"dropout": 0.0, "mix_support": sup}, loss={"gen_part_input_keep": (0.3, 0.3)}
         )
         for sup in ("overlap", "measured")
     }
     models, batch = LeadModels(cfgs["overlap"]), _batch(cfgs["overlap"])
     models.eval()
+    out = {}
     with torch.no_grad():
-        out = {sup: generator_losses(models, batch, cfg) for sup, cfg in cfgs.items()}
+        for sup, cfg in cfgs.items():
+            torch.manual_seed(3)  # the same input crop for both
+            out[sup] = generator_losses(models, batch, cfg)
     (_, a, pa), (_, b, pb) = out["overlap"], out["measured"]
-    # Stage 1 mixes with D_0, the partial depth itself: the same fake for both supports.
-    assert torch.equal(pa[0][2], pb[0][2])
-    assert all(map(torch.isfinite, (torch.tensor(b["photo"]), torch.tensor(b["pseudo"]))))
+    # pairs[1][1]: D_1, the whole depth stage 1 passed on to stage 2.
+    assert torch.equal(pa[1][1], pb[1][1])
+    assert math.isfinite(b["photo"]) and math.isfinite(b["pseudo"])
     assert b["pseudo"] != pytest.approx(a["pseudo"], rel=1e-6)
 
 
