@@ -46,14 +46,17 @@ COLUMNS = (
 
 
 def stage_rows(model, rgb, part) -> list[dict[str, float]]:
-    """One frame (network-size tensors, batch 1) -> per stage the per-frame medians."""
+    """One frame (network-size tensors, batch 1) -> per stage the per-frame medians.
+
+    The loop is `model.ppg.propagate`'s for the PDC composition, written out because the
+    columns need what it does not return: each stage's mix and its output before
+    `keep_measured` replaces the returns (with which out/meas would be 1 by construction)."""
     import torch
 
     from model.pdc import pdc_select
     from model.ppg import (
         crop,
         keep_measured,
-        masked_median,
         median_ratio_mix,
         pad_into,
         stage_boxes,
@@ -76,7 +79,7 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
         prev_pad = pad_into(prev, boxes[i - 1], b)
         blur, rgb_i, part_i = crop(teacher, b), crop(rgb, b), crop(part, b)
         old = prev_pad > 0
-        ratio = masked_median(prev_pad, old) / masked_median(blur, old)
+        overlap, _ = median_ratio_mix(prev_pad, blur, "overlap")
         scaled, mixed = median_ratio_mix(prev_pad, blur, mc.mix_support, part_i)
         n = mc.n_samples
         out = model.generator(rgb_i.repeat(n, 1, 1, 1), mixed.repeat(n, 1, 1, 1))[0]
@@ -86,15 +89,13 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
         err = (d[meas] / part_i[meas]).log().abs()
         rows.append(
             {
-                "overlap/s": float(ratio[0]) / s,
+                "overlap/s": med((overlap / blur).flatten()) / s,
                 "used/s": med((scaled / blur).flatten()) / s,
                 "out/sDt crop": med(rel.flatten()),
                 "out/sDt new": med(rel[~old[0, 0]]),
                 "out/in old": med((d / mixed)[old]),
                 "out/meas": med(d[meas] / part_i[meas]),
-                "within 25 %": float((err < math.log(1.25)).float().mean())
-                if err.numel()
-                else math.nan,
+                "within 25 %": float((err < math.log(1.25)).float().mean()),  # NaN: no return
             }
         )
         prev = keep_measured(d, part_i) if mc.keep_measured else d
@@ -103,8 +104,8 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("checkpoint", type=Path)
-    ap.add_argument("dataset", type=Path)
+    ap.add_argument("checkpoint", type=Path, help="a lead-train model.pt or step_*.pt")
+    ap.add_argument("dataset", type=Path, help="a lead-build-dataset folder")
     ap.add_argument("--split", default="test")
     ap.add_argument("--captures", default="s11,s12,s13", help="source captures to score")
     ap.add_argument("--stride", type=int, default=6, help="every k-th frame (near-duplicates)")
@@ -115,14 +116,19 @@ def main() -> int:
         raise SystemExit(f"bench_stages: --stride must be >= 1, got {args.stride}")
 
     import torch
+    from rich.progress import track
 
     from dataset.store import DatasetReader
     from model.data import SubsetSource
     from model.inference import load_checkpoint, to_network
+    from rig.errors import LeadError
 
     torch.set_num_threads(args.threads)
-    model = load_checkpoint(args.checkpoint)
-    reader = DatasetReader(args.dataset, args.split)
+    try:
+        model = load_checkpoint(args.checkpoint)
+        reader = DatasetReader(args.dataset, args.split)
+    except (LeadError, OSError) as err:
+        raise SystemExit(f"bench_stages: {err}") from None
     caps = {c for c in args.captures.split(",") if c}
     keep = [i for i, r in enumerate(reader.records) if not caps or r.source.capture in caps]
     source = SubsetSource(reader, keep[:: args.stride])
@@ -130,7 +136,7 @@ def main() -> int:
         raise SystemExit(f"bench_stages: no {args.split} frame of captures {sorted(caps)}")
     frames = []
     with torch.no_grad():
-        for j in range(len(source)):
+        for j in track(range(len(source)), description="frames", transient=True):
             sample = source.sample(j)
             rgb, part = to_network(model, sample.image, sample.partial_depth)
             torch.manual_seed(args.seed * 1_000_003 + j)
