@@ -71,7 +71,8 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
     rows = []
 
     def med(x: torch.Tensor) -> float:
-        # The two middle values averaged, as `masked_median` does.
+        # The median of the logs: an even count takes the geometric mean of the middle pair
+        # (`masked_median` takes their arithmetic mean).
         return float(x.log().float().quantile(0.5).exp()) if x.numel() else math.nan
 
     for i in range(1, mc.n_stages + 1):

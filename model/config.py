@@ -17,6 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from model.errors import ModelError
 
+MixSupport = Literal["overlap", "crop", "measured"]  # Eq. (1)'s median support (model.ppg)
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -45,7 +47,7 @@ class ModelConfig(_Strict):
     )  # PDC samples per stage (§3.4: "we run the generator for 5 times")
     pdc_lambda: float = Field(1.0, ge=0)  # PDC weight of the partial depth (Eq. 4; not stated)
     # The median support of Eq. (1)'s ratio (model.ppg.median_ratio_mix).
-    mix_support: Literal["overlap", "crop", "measured"] = "overlap"
+    mix_support: MixSupport = "overlap"
     # Each stage's depth keeps the measured depth where the partial depth has a return, before it
     # is passed on (not in the paper; see model.ppg.keep_measured). Training and test alike; at
     # test time the output keeps them at the image's size too (model.inference.keep_returns).

@@ -9,11 +9,13 @@ sample of a batch has the same (h, w), so crops stack into one tensor.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import get_args
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from model.config import MixSupport
 from model.pdc import pdc_select, uncertainty
 from model.stn import DepthNet, encode_depth, normalise_rgb
 
@@ -110,7 +112,7 @@ def offsets(boxes: torch.Tensor, dtype=torch.float32, device=None) -> torch.Tens
     return boxes[:, [1, 0]].to(dtype=dtype, device=device)
 
 
-MIX_SUPPORTS = ("overlap", "crop", "measured")
+MIX_SUPPORTS = get_args(MixSupport)
 
 
 def median_ratio_mix(
