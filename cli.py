@@ -806,6 +806,12 @@ def _train(args: argparse.Namespace) -> int:
     from model.train import train
 
     source = open_split(args.dataset, cfg.data.split)
+    if cfg.loss.w_travel > 0 and not any(r.travel_m for r in source.records):
+        print(
+            f"lead-train: note: loss.w_travel is {cfg.loss.w_travel:g} but no {cfg.data.split} "
+            "sample records travel_m (no GNSS log in the captures?): the term adds nothing",
+            file=sys.stderr,
+        )
     update, stop = _train_progress(cfg.optim.teacher_steps + cfg.optim.generator_steps)
     try:
         path = train(

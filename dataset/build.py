@@ -247,6 +247,8 @@ class LeadTask:
     lidar_ok: bool
     lidar_covered: bool
     station: StationRef | None = None
+    # metres driven t-1 -> t and t -> t+1 (GNSS speed over ground), None where unknown
+    travel_m: tuple[float | None, float | None] = (None, None)
 
 
 @dataclass(frozen=True)
@@ -345,6 +347,7 @@ def _build_lead(task: LeadTask, ds: Path, cfg: BuildConfig, stats: dict) -> stor
         "lidar_covered": bool(task.lidar_covered),
         "partial_pixels": int((partial > 0).sum()),
     }
+    travel = (task.travel_m[0] if prev else None, task.travel_m[1] if nxt else None)
     partial_rel = f"partial/{task.sample_id}.tif"
     gt_rel = None
     if task.station is not None:
@@ -362,6 +365,7 @@ def _build_lead(task: LeadTask, ds: Path, cfg: BuildConfig, stats: dict) -> stor
         prev_image=prev,
         next_image=nxt,
         intrinsics=store.IntrinsicsRecord.of(task.intrinsics),
+        travel_m=None if travel == (None, None) else travel,
         source=store.SourceRecord(
             kind="lead",
             capture=task.capture,
@@ -834,6 +838,7 @@ def plan_capture(
         intr = undistorted_intrinsics(raw_intr)
     offset = int(cap.rig.camera.time_offset_ns)
     lidar_t = np.asarray(frames.timestamps_ns, np.int64) - offset
+    travel = _frame_travel(cap, lidar_t, name, notes)
     station_of: dict[int, StationRef] = {}
     in_window = np.zeros(len(frames), dtype=bool)
     for spec in cap.rig.stations:
@@ -897,12 +902,40 @@ def plan_capture(
                         T_cam_lidar=T_cl,
                         points_lidar=np.ascontiguousarray(fp.points.xyz, dtype=np.float32),
                         lidar_ok=fp.ok, lidar_covered=fp.covered, station=st,
+                        travel_m=(_finite(travel[i, 0]), _finite(travel[i, 1])),
                     )  # fmt: skip
                 if i >= max(wanted, default=-1):
                     break
 
     ids = tuple(store.check_sample_id(v[0]) for v in wanted.values())
     return Plan(ids, tasks, tuple(notes))
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _frame_travel(cap, frame_utc_ns: np.ndarray, name: str, notes: list[str]) -> np.ndarray:
+    """(F, 2) metres driven from frame i-1 to i and from i to i+1 (GNSS speed over ground
+    integrated between the frames' times; the LiDAR clock is GNSS time), NaN where unknown.
+    frame_utc_ns: (F,) int64 frame times on the LiDAR clock."""
+    from rig.errors import SyncError
+    from rig.gnss import read_speed_track, travelled_m
+
+    out = np.full((len(frame_utc_ns), 2), np.nan)
+    if cap.rig.gnss is None or len(frame_utc_ns) < 2:
+        return out
+    try:
+        track = read_speed_track(cap.path(cap.rig.gnss.nmea))
+    except SyncError as err:
+        notes.append(f"{name}: {err}: no travel distances")
+        return out
+    step = travelled_m(track, frame_utc_ns[:-1], frame_utc_ns[1:])
+    out[1:, 0] = step
+    out[:-1, 1] = step
+    if not np.isfinite(step).any():
+        notes.append(f"{name}: no GNSS fix spans the camera frames: no travel distances")
+    return out
 
 
 # --- executors ---------------------------------------------------------------------------------

@@ -33,7 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import tifffile
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, ValidationError
 
 from dataset.errors import DatasetError
 from rig.camera import Intrinsics
@@ -260,6 +260,9 @@ class SampleRecord(_Strict):
     intrinsics: IntrinsicsRecord
     source: SourceRecord
     resampling: str | None = None  # KITTI: center | sparse | random | bottom
+    # Metres the vehicle drove from t-1 to t and from t to t+1 (GNSS speed over ground), each
+    # None where unknown (no GNSS log, no fix around the frames, no such neighbour).
+    travel_m: tuple[NonNegativeFloat | None, NonNegativeFloat | None] | None = None
     quality: dict[str, float | int | bool | str | None] = Field(default_factory=dict)
 
     def paths(self) -> list[str]:

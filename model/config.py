@@ -106,6 +106,12 @@ class LossConfig(_Strict):
     w_pe: float = 1.0  # teacher: photometric
     w_part: float = 1.0  # teacher: partial depth (not stated)
     w_smooth: float = 1e-3  # teacher: edge-aware smoothness, divided by 2^s (Monodepth2)
+    # Teacher: the pose network's translation against the metres driven between the frames
+    # (the dataset's GNSS `travel_m`; PackNet-SfM's velocity supervision, not in the paper).
+    # Without it the translation's scale is free wherever no LiDAR return pins the depth, and
+    # the teacher's depth away from the returns takes whatever scale the pose network drifts
+    # to. Samples without a known distance add nothing. 0: off.
+    w_travel: float = Field(0.0, ge=0)
     w_peg: float = 1.0  # generator: photometric with the scaled pose (not stated)
     w_pseudo: float = 1.0  # generator: pseudo depth (not stated)
     # Generator: the teacher's partial-depth loss L_part on every stage's depth over the measured
@@ -251,6 +257,14 @@ PRESETS: dict[str, dict[str, Any]] = {
             "part_input_keep": (0.4, 1.0),
             "gen_part_input_keep": (0.4, 1.0),
             "w_gen_part": 1.0,
+            # LossConfig.w_travel: on the simulated benchmark (held-out streets, ground truth
+            # to 500 m, training seeds 0-3) the pose network's translation went from 1.33x /
+            # 1.37x the true path (seeds 2, 3) to 1.04x / 0.99x, and the teacher with P scaling
+            # outside the input from delta1 0.510 / 0.517 / 0.527 / 0.431 to 0.559 / 0.608 /
+            # 0.571 / 0.539; the full model's delta1 there rose on every seed (mean 0.527 ->
+            # 0.567), but it no longer beats that stronger teacher on every check (README).
+            # Off in "paper" (not in the paper).
+            "w_travel": 0.1,
         },
         "optim": {"lr": 3e-4, "disc_lr": 1e-4, "teacher_steps": 1200, "generator_steps": 400},
     },

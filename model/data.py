@@ -30,6 +30,8 @@ class SampleRecord(Protocol):
     resampling: str | None  # KITTI resampling mode (center | sparse | random | bottom) or None
     prev_image: str | None  # the t-1 / t+1 frames' paths, None where the drive has none
     next_image: str | None
+    # metres driven t-1 -> t and t -> t+1 (GNSS), each None where unknown; optional attribute
+    travel_m: tuple[float | None, float | None] | None
 
 
 class FrameSample(Protocol):
@@ -56,7 +58,8 @@ class SampleSource(Protocol):
 class Batch:
     """A collated batch. frames: (B, 3, 3, H, W) float in [0, 1] for t-1, t, t+1 (clean, for the
     losses); frames_aug: the same with colour jitter (the networks' input); partial, gt: (B, 1,
-    H, W) metres, 0 = none; K: (B, 3, 3) at (H, W); index: (B,) dataset indices."""
+    H, W) metres, 0 = none; K: (B, 3, 3) at (H, W); index: (B,) dataset indices; travel: (B, 2)
+    metres driven t-1 -> t and t -> t+1, NaN where unknown (`SampleRecord.travel_m`)."""
 
     frames: torch.Tensor
     frames_aug: torch.Tensor
@@ -64,6 +67,7 @@ class Batch:
     gt: torch.Tensor
     K: torch.Tensor
     index: torch.Tensor
+    travel: torch.Tensor
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
         return Batch(
@@ -205,7 +209,15 @@ class FrameDataset(torch.utils.data.Dataset):
             "gt": torch.from_numpy(np.ascontiguousarray(gt))[None].float(),
             "K": torch.from_numpy(K).float(),
             "index": torch.tensor(int(index)),
+            "travel": torch.tensor(record_travel(s.record), dtype=torch.float32),
         }
+
+
+def record_travel(record: SampleRecord) -> tuple[float, float]:
+    """A record's (t-1 -> t, t -> t+1) metres driven, NaN where unknown (records of sources
+    that do not carry `travel_m` included)."""
+    travel = getattr(record, "travel_m", None) or (None, None)
+    return tuple(float("nan") if d is None else float(d) for d in travel)
 
 
 def collate(items: list[dict[str, Any]]) -> Batch:

@@ -93,6 +93,21 @@ def partial_depth_loss(depth: torch.Tensor, partial: torch.Tensor) -> torch.Tens
     return per_image.mean()
 
 
+def travel_loss(translations: list[torch.Tensor], travel: torch.Tensor) -> torch.Tensor:
+    """The pose network's translation against the distance driven (the velocity supervision of
+    PackNet-SfM, Guizilini et al. 2020): the mean of | |t_k| - d_k | over the frame pairs whose
+    distance is known, 0 when none is. It fixes the translation's metric scale, which the
+    photometric loss leaves free, and through it the scale of the depth it supervises.
+
+    translations: [t-1 -> t, t -> t+1], each (B, 3) metres (the order of `travel`'s columns);
+    travel: (B, 2) metres driven, NaN = unknown.
+    """
+    norms = torch.stack([t.float().norm(dim=1) for t in translations], dim=1)  # (B, 2)
+    known = torch.isfinite(travel)
+    err = (norms - torch.nan_to_num(travel)).abs() * known
+    return err.sum() / known.sum().clamp_min(1)
+
+
 def pseudo_depth_loss(
     depth: torch.Tensor,
     pseudo: torch.Tensor,

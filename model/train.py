@@ -51,6 +51,7 @@ from model.losses import (
     partial_depth_loss,
     pseudo_depth_loss,
     smoothness,
+    travel_loss,
 )
 from model.pose import PoseNet, pose_matrices, relative_poses
 from model.ppg import (
@@ -218,7 +219,8 @@ def teacher_losses(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Paper Eq. L_t = w_pe L_pe + w_p L_part + w_s L_smooth, over the output scales.
     With `loss.part_input_keep` the teacher's input is a random crop of the partial depth
-    (`crop_partial_input`) while L_part scores all of it.
+    (`crop_partial_input`) while L_part scores all of it. With `loss.w_travel` the pose
+    network's translations are also held to the metres driven (`travel_loss`).
 
     automask: auto-masking on or off (None: the config's `automask`; `_step` turns it off before
     `automask_after`). Every scale's depth is upsampled to the input size before warping
@@ -254,7 +256,12 @@ def teacher_losses(
     n = len(depths)
     pe, part, smooth = pe_sum / n, part_sum / n, smooth_sum / n
     total = lc.w_pe * pe + lc.w_part * part + lc.w_smooth * smooth
-    return total, _floats({"loss": total, "photo": pe, "partial": part, "smooth": smooth})
+    logs = {"loss": total, "photo": pe, "partial": part, "smooth": smooth}
+    if lc.w_travel > 0:
+        travel = travel_loss([poses[-1][1], poses[1][1]], batch.travel)
+        total = total + lc.w_travel * travel
+        logs.update(loss=total, travel=travel)
+    return total, _floats(logs)
 
 
 def generator_losses(

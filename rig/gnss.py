@@ -13,8 +13,11 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
 
 from rig.control import LidarControl, SetUtcRequest, UtcTime
 from rig.errors import ControlError, SyncError
@@ -23,13 +26,17 @@ __all__ = [
     "GnssTimeSync",
     "RmcFix",
     "SetUtcRequest",
+    "SpeedTrack",
     "UtcTime",
     "format_rmc",
     "nmea_checksum",
     "open_serial",
     "parse_rmc",
+    "read_speed_track",
     "rmc_set_utc_request",
+    "speed_track",
     "split_sentence",
+    "travelled_m",
 ]
 
 RMC_TALKERS = ("GP", "GN")  # the ones the Livox SDK accepts: GPS only and multi-constellation
@@ -180,6 +187,89 @@ def format_rmc(
         ]
     )
     return f"${body}*{nmea_checksum(body):02X}"
+
+
+MPS_PER_KNOT = 1852.0 / 3600.0
+
+
+@dataclass(frozen=True)
+class SpeedTrack:
+    """Speed over ground along a drive, from RMC fixes. utc_ns: (N,) int64 ns since the Unix
+    epoch, increasing; speed_mps: (N,) float64 metres per second. skipped: lines of the log that
+    were not a usable RMC fix (other sentences, bad checksums, void fixes, no speed)."""
+
+    utc_ns: np.ndarray
+    speed_mps: np.ndarray
+    skipped: int = 0
+
+
+def speed_track(lines: Iterable[str]) -> SpeedTrack:
+    """The speed over ground of the valid RMC fixes among NMEA `lines`. A serial log mixes in
+    other sentences and tears lines when the port is opened mid-sentence, so every line that is
+    not a usable fix is skipped and counted, not raised. Fixes are ordered by time; a repeated
+    time keeps its first fix."""
+    times, speeds, skipped = [], [], 0
+    for line in lines:
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            fix = parse_rmc(line)
+        except SyncError:
+            skipped += 1
+            continue
+        if not fix.valid or fix.speed_knots is None:
+            skipped += 1
+            continue
+        times.append(fix.utc.to_ns() + round(fix.fraction_s * 1e9))
+        speeds.append(fix.speed_knots * MPS_PER_KNOT)
+    t = np.asarray(times, np.int64)
+    v = np.asarray(speeds, np.float64)
+    order = np.argsort(t, kind="stable")
+    t, v = t[order], v[order]
+    keep = np.ones(len(t), bool)
+    keep[1:] = t[1:] != t[:-1]
+    return SpeedTrack(t[keep], v[keep], skipped + int((~keep).sum()))
+
+
+def read_speed_track(path: str | Path) -> SpeedTrack:
+    """`speed_track` of an NMEA log file (one sentence a line, any line ending); SyncError if
+    the file cannot be read as text."""
+    try:
+        text = Path(path).read_text(encoding="ascii", errors="replace")
+    except OSError as err:
+        raise SyncError(f"cannot read the NMEA log {path}: {err}") from err
+    return speed_track(text.splitlines())
+
+
+def travelled_m(track: SpeedTrack, t0_ns: np.ndarray, t1_ns: np.ndarray) -> np.ndarray:
+    """Distance driven between t0_ns and t1_ns ((M,) int64, Unix ns, either order), metres:
+    the integral of the speed, linear between fixes. NaN where an interval is not inside the
+    track's time span (before the first or after the last fix), or the track has fewer than two
+    fixes. -> (M,) float64, >= 0.
+
+    The fixes give the vehicle's speed, so on a curve a camera off the rear axle moves slightly
+    more or less than this; at road curvatures the difference is well under a per cent."""
+    t0 = np.asarray(t0_ns, np.int64)
+    t1 = np.asarray(t1_ns, np.int64)
+    lo, hi = np.minimum(t0, t1), np.maximum(t0, t1)
+    out = np.full(lo.shape, np.nan)
+    t, v = track.utc_ns, track.speed_mps
+    if len(t) < 2:
+        return out
+    # Cumulative distance at each fix (trapezoids), then the quadratic inside each interval.
+    dt = np.diff(t).astype(np.float64) * 1e-9
+    cum = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
+
+    def at(x: np.ndarray) -> np.ndarray:
+        k = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
+        tau = (x - t[k]).astype(np.float64) * 1e-9
+        slope = (v[k + 1] - v[k]) / dt[k]
+        return cum[k] + v[k] * tau + 0.5 * slope * tau**2
+
+    inside = (lo >= t[0]) & (hi <= t[-1])
+    out[inside] = at(hi[inside]) - at(lo[inside])
+    return out
 
 
 def _format_angle(deg: float, deg_digits: int, hemis: str) -> tuple[str, str]:

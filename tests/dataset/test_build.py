@@ -225,6 +225,31 @@ def test_simulated_capture_builds_train_and_test_samples(tiny_capture, tmp_path)
     assert {r.source.frame for r in train}.isdisjoint(station_frames)
     sample = reader.sample(reader.index_of(train[len(train) // 2].id))
     assert sample.prev_image is not None and sample.next_image is not None
+    # The metres driven to each neighbour (the GNSS log's speed over ground) against the
+    # simulator's true path between the two frames' times.
+    traj = np.genfromtxt(tiny_capture / "truth" / "trajectory.csv", delimiter=",", skip_header=1)
+    stamps = {
+        row.split(",")[0].removesuffix(".png"): int(row.split(",")[1])
+        for row in (tiny_capture / "camera" / "timestamps.csv").read_text().splitlines()[1:]
+    }
+
+    def path_m(a: str, b: str) -> float:
+        t = np.linspace(stamps[a], stamps[b], 11)
+        xyz = np.stack([np.interp(t, traj[:, 0], traj[:, k]) for k in (1, 2, 3)], axis=1)
+        return float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum())
+
+    got, want = [], []
+    for r in train:
+        for side, rel in zip(r.travel_m or (None, None), (r.prev_image, r.next_image)):
+            if side is not None:
+                got.append(side)
+                want.append(path_m(r.source.frame, Path(rel).stem))
+    assert len(got) > 0.8 * 2 * len(train)  # the ends of the drive lie outside the 1 Hz fixes
+    # Speed is linear between the 1 Hz fixes, and this drive is mostly the simulator's 2 m/s^2
+    # ramps: over a frame's 0.1 s that is off by up to 5 cm (1 cm typically).
+    err = np.abs(np.array(got) - np.array(want))
+    assert np.median(err) < 0.015 and err.max() < 0.06, (np.median(err), err.max())
+    assert max(want) > 0.2  # the vehicle drives
     assert (sample.partial_depth > 0).mean() > 0.02  # the Tele-15 window in a 41 x 31 deg frame
     gts, truths, partial_err = [], [], []
     for r in (r for r in reader.records if r.split == "test"):
@@ -522,3 +547,31 @@ def test_a_killed_two_worker_capture_build_resumes_to_the_clean_dataset(tiny_cap
     s = build_dataset(killed, captures=[str(tiny_capture)], cfg=cfg, calibrations=calibs)
     assert s.skipped == len(recs) and s.built == total - len(recs) and s.failed == 0
     assert _tree_hashes(killed) == _tree_hashes(clean)
+
+
+def test_frame_travel_without_gnss_or_without_fixes_is_unknown_and_noted(tmp_path):
+    from types import SimpleNamespace
+
+    from dataset.build import _frame_travel
+    from rig.gnss import format_rmc
+
+    frames = 1_713_598_036_000_000_000 + np.arange(4, dtype=np.int64) * 100_000_000
+    no_gnss = SimpleNamespace(rig=SimpleNamespace(gnss=None))
+    notes: list[str] = []
+    assert np.isnan(_frame_travel(no_gnss, frames, "cap", notes)).all() and notes == []
+    log = tmp_path / "nmea.log"
+
+    def cap(lines):
+        log.write_text("".join(line + "\r\n" for line in lines))
+        return SimpleNamespace(rig=SimpleNamespace(gnss=SimpleNamespace(nmea="nmea.log")),
+                               path=lambda rel: tmp_path / rel)  # fmt: skip
+
+    late = [format_rmc(int(frames[-1]) + k * 1_000_000_000, 48.0, 11.0, 2.0) for k in (1, 2)]
+    assert np.isnan(_frame_travel(cap(late), frames, "cap", notes)).all()
+    assert notes == ["cap: no GNSS fix spans the camera frames: no travel distances"]
+    around = [format_rmc(int(frames[0]) + k * 1_000_000_000, 48.0, 11.0, 3.0) for k in (-1, 1)]
+    travel = _frame_travel(cap(around), frames, "cap", notes)
+    # 3 knots for 0.1 s between frames; none before the first frame nor after the last
+    assert np.isnan(travel[0, 0]) and np.isnan(travel[-1, 1])
+    np.testing.assert_allclose(travel[1:, 0], 3 * 1852 / 3600 * 0.1, rtol=1e-6)
+    np.testing.assert_allclose(travel[:-1, 1], travel[1:, 0])

@@ -97,6 +97,7 @@ def _record(i: int, split="train", gt=True) -> SampleRecord:
         next_image=f"images/cap/{i + 1:04d}.png",
         intrinsics=IntrinsicsRecord.of(intr),
         source=SourceRecord(kind="lead", capture="cap", frame=f"{i:04d}", timestamp_ns=i * 100),
+        travel_m=(0.25 * i if i > 0 else None, 0.5),
         quality={"partial_pixels": i},
     )
 
@@ -170,6 +171,9 @@ def test_malformed_manifest_lines_are_errors(tmp_path):
         json.dumps({**bad_split, "split": "train", "image": "../x.png"})
         + "\n": "inside the dataset",
         json.dumps({**bad_split, "split": "train", "id": "a/b"}) + "\n": "sample id",
+        json.dumps({**bad_split, "split": "train", "travel_m": [0.3, -0.1]})
+        + "\n": "greater than or equal to 0",
+        json.dumps({**bad_split, "split": "train", "travel_m": [0.3]}) + "\n": "travel_m",
     }
     for line, match in cases.items():
         path.write_text(good + line)

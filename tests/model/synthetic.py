@@ -20,6 +20,7 @@ class SynthRecord:
     id: str
     split: str = "train"
     resampling: str | None = None
+    travel_m: tuple[float | None, float | None] | None = None  # metres to t-1 and t+1
 
 
 @dataclass(frozen=True)
@@ -180,7 +181,7 @@ class SynthSource:
             img, gt = render(scene, self.K, self.height, self.width, z)
             prev, _ = render(scene, self.K, self.height, self.width, z - self.step)
             nxt, _ = render(scene, self.K, self.height, self.width, z + self.step)
-            rec = SynthRecord(f"s{seed}_{i:04d}", "train", self.mode)
+            rec = SynthRecord(f"s{seed}_{i:04d}", "train", self.mode, (self.step, self.step))
             self._cache[i] = SynthSample(
                 img, partial_from_gt(gt, self.mode), gt, prev, nxt, self.K.copy(), rec
             )
@@ -195,9 +196,11 @@ def write_dataset(
     height: int = 64,
     width: int = 96,
     mode: str = "center",
+    travel: bool = True,
 ):
     """A dataset folder in the store's format (`dataset.store`): every frame of the train drives
-    with its neighbours, and the test drives' frames with ground truth."""
+    with its neighbours, and the test drives' frames with ground truth; with `travel`, the
+    metres driven to the neighbours (`travel_m`)."""
     from pathlib import Path
 
     from dataset.store import (
@@ -250,6 +253,7 @@ def write_dataset(
                             kind="lead", capture=f"synthetic-{seed}", frame=f"{f:03d}"
                         ),
                         resampling=mode,
+                        travel_m=(step, step) if travel else None,
                     )
                     writer.append(rec)
                     records.append(rec)

@@ -68,6 +68,17 @@ def test_train_from_a_teacher_of_an_unknown_config_is_one_line(ds, tmp_path, cap
     assert len(err.splitlines()) == 1
 
 
+def test_a_travel_loss_on_a_dataset_without_travel_is_noted(tmp_path, capsys):
+    ds = write_dataset(tmp_path / "ds", [0], [], frames=2, travel=False)
+    over = yaml.safe_load(_micro_yaml(tmp_path / "micro.yaml", 1, 0).read_text())
+    over["loss"] = {"w_travel": 0.1}
+    (tmp_path / "travel.yaml").write_text(yaml.safe_dump(over))
+    argv = [str(ds), "--out", str(tmp_path / "run"), "--config", str(tmp_path / "travel.yaml")]
+    assert cli.train_main(argv) == 0
+    err = capsys.readouterr().err
+    assert "loss.w_travel is 0.1 but no train sample records travel_m" in err
+
+
 def test_train_then_eval(ds, tmp_path, capsys):
     run = tmp_path / "run"
     cfg = _micro_yaml(tmp_path / "micro.yaml")

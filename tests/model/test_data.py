@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 
 import numpy as np
@@ -14,6 +15,7 @@ from model.data import (
     StepBatches,
     collate,
     make_loader,
+    record_travel,
     resize_sparse_depth,
     scale_K,
     with_neighbours,
@@ -59,6 +61,11 @@ def test_dataset_items_and_collate():
     assert torch.equal(ds[(0, 7)]["frames_aug"], ds[(0, 7)]["frames_aug"])  # seeded
     moved = batch.to("cpu")
     assert isinstance(moved, Batch) and torch.equal(moved.partial, batch.partial)
+    # the synthetic camera steps 0.6 m a frame, and its records say so
+    assert torch.allclose(batch.travel, torch.full((2, 2), 0.6))
+    d = record_travel(SynthRecord("x", travel_m=(0.5, None)))
+    assert d[0] == 0.5 and math.isnan(d[1])
+    assert all(math.isnan(v) for v in record_travel(SimpleNamespace(id="y")))  # no such field
 
 
 def test_flip_mirrors_images_depth_and_principal_point():

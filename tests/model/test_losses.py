@@ -16,6 +16,7 @@ from model.losses import (
     pseudo_depth_loss,
     smoothness,
     ssim_distance,
+    travel_loss,
 )
 
 
@@ -111,3 +112,16 @@ def test_gan_losses_at_zero_logits():
     assert float(discriminator_loss(z, z)) == pytest.approx(2 * math.log(2))
     assert float(generator_adversarial_loss(z)) == pytest.approx(math.log(2))
     assert float(discriminator_loss(torch.full((4,), 10.0), torch.full((4,), -10.0))) < 1e-3
+
+
+def test_travel_loss_by_hand_skips_unknown_distances():
+    t_prev = torch.tensor([[3.0, 0.0, 4.0], [0.0, 0.0, 1.0]])  # |t| = 5 and 1 m
+    t_next = torch.tensor([[0.0, 0.6, 0.8], [0.0, 0.0, 2.0]])  # |t| = 1 and 2 m
+    travel = torch.tensor([[4.0, float("nan")], [1.5, 2.0]])
+    # known pairs: |5 - 4| = 1, |1 - 1.5| = 0.5, |2 - 2| = 0
+    assert float(travel_loss([t_prev, t_next], travel)) == pytest.approx(0.5)
+    none = torch.full((2, 2), float("nan"))
+    assert float(travel_loss([t_prev, t_next], none)) == 0.0
+    t = t_prev.clone().requires_grad_(True)
+    travel_loss([t, t_next], torch.tensor([[4.0, float("nan")], [float("nan")] * 2])).backward()
+    assert torch.allclose(t.grad[0], torch.tensor([0.6, 0.0, 0.8])) and not t.grad[1].any()

@@ -17,6 +17,7 @@ import torch
 
 from model.data import FrameDataset, StepBatches, make_loader
 from model.errors import ModelError
+from model.losses import travel_loss
 from model.ppg import crop, stage_boxes
 from model.train import (
     LeadModels,
@@ -59,6 +60,32 @@ def test_teacher_loss_falls_when_overfitting_one_batch():
         opt.step()
         losses.append(logs["loss"])
     assert _falls(losses), losses
+
+
+def test_travel_loss_holds_the_pose_translation_to_the_metres_driven():
+    cfg0 = micro_config()
+    cfg = micro_config(loss={"w_travel": 0.5})
+    torch.manual_seed(0)
+    models, batch = LeadModels(cfg), _batch(cfg)
+    torch.manual_seed(1)
+    base, logs0 = teacher_losses(models, batch, cfg0)
+    torch.manual_seed(1)
+    total, logs = teacher_losses(models, batch, cfg)
+    assert "travel" not in logs0
+    assert float((total - base).detach()) == pytest.approx(0.5 * logs["travel"], rel=1e-5)
+    # The synthetic camera steps 0.6 m a frame: the pose network, trained on the travel term
+    # alone, learns that scale.
+    opt = torch.optim.Adam(models.pose.parameters(), lr=1e-2)
+    for _ in range(60):
+        _, t_p = models.pose(batch.frames[:, 0], batch.frames[:, 1])
+        _, t_n = models.pose(batch.frames[:, 1], batch.frames[:, 2])
+        loss = travel_loss([t_p, t_n], batch.travel)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        _, t_n = models.pose(batch.frames[:, 1], batch.frames[:, 2])
+    assert torch.allclose(t_n.norm(dim=1), torch.full((2,), 0.6), atol=0.05), t_n.norm(dim=1)
 
 
 def test_crop_partial_input_keeps_one_box_inside_the_measured_extent():

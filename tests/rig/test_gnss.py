@@ -11,13 +11,18 @@ from rig import control as c
 from rig.errors import ControlError, SyncError
 from rig.fake_lidar import FakeTele15, ReplayPackets
 from rig.gnss import (
+    MPS_PER_KNOT,
     GnssTimeSync,
+    SpeedTrack,
     format_rmc,
     nmea_checksum,
     open_serial,
     parse_rmc,
+    read_speed_track,
     rmc_set_utc_request,
+    speed_track,
     split_sentence,
+    travelled_m,
 )
 from rig.livox import (
     TimestampType,
@@ -117,6 +122,64 @@ def test_format_rmc_round_trip():
     assert (fix.speed_knots, fix.course_deg) == (12.5, 359.99)
     void = parse_rmc(format_rmc(utc_ns, 0.0, 0.0, valid=False, talker="GN"))
     assert not void.valid and void.talker == "GN"
+
+
+T0 = 1_713_598_036_000_000_000  # 2024-04-20 07:27:16 UTC, a whole second
+S = 1_000_000_000
+
+
+def _accelerating_log() -> list[str]:
+    """Fixes once a second for 6 s: 2 m/s at first, +1 m/s each second (speed to 0.01 kn)."""
+    return [format_rmc(T0 + k * S, 48.0, 11.7, (2.0 + k) / MPS_PER_KNOT, 90.0) for k in range(6)]
+
+
+def test_speed_track_integrates_the_speed_between_fixes():
+    track = speed_track(_accelerating_log())
+    assert track.skipped == 0
+    np.testing.assert_array_equal(track.utc_ns, T0 + np.arange(6) * S)
+    np.testing.assert_allclose(track.speed_mps, 2.0 + np.arange(6), atol=0.003)
+    # v(t) = 2 + t (s from T0): the distance from a to b is 2 (b - a) + (b^2 - a^2) / 2.
+    a = np.array([0.0, 0.25, 1.9, 4.5, 3.0])
+    b = np.array([0.1, 1.75, 2.1, 5.0, 2.0])  # the last pair in reverse order
+    d = travelled_m(track, (T0 + a * S).astype(np.int64), (T0 + b * S).astype(np.int64))
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    np.testing.assert_allclose(d, 2 * (hi - lo) + (hi**2 - lo**2) / 2, rtol=2e-3)
+
+
+def test_travel_outside_the_fixes_is_unknown():
+    track = speed_track(_accelerating_log())
+    d = travelled_m(
+        track, np.array([T0 - 1, T0, T0 + 5 * S]), np.array([T0 + S, T0 + 5 * S, T0 + 5 * S + 1])
+    )
+    assert np.isnan(d[0]) and np.isfinite(d[1]) and np.isnan(d[2])
+    one = SpeedTrack(np.array([T0], np.int64), np.array([3.0]))
+    assert np.isnan(travelled_m(one, np.array([T0]), np.array([T0]))).all()
+
+
+def test_speed_track_skips_what_is_not_a_usable_fix(tmp_path):
+    good = _accelerating_log()
+    lines = [
+        GGA,
+        good[2],
+        "$GPRMC,0727",  # torn by opening the port mid-sentence
+        good[0][:-2] + "00",  # bad checksum
+        format_rmc(T0 + 9 * S, 48.0, 11.7, 5.0, valid=False),  # void: no fix
+        sentence("GPRMC,072725.00,A,4800.00000,N,01142.00000,E,,90.00,200424,,,A"),  # no speed
+        good[1],
+        good[0],
+        good[1],  # a repeated time keeps the first fix
+        "",
+    ]
+    track = speed_track(lines)
+    np.testing.assert_array_equal(track.utc_ns, T0 + np.arange(3) * S)
+    assert track.skipped == 6
+    path = tmp_path / "nmea.log"
+    path.write_bytes(("\r\n".join(good) + "\r\n").encode() + b"\xff\r\n")
+    from_file = read_speed_track(path)
+    np.testing.assert_array_equal(from_file.utc_ns, speed_track(good).utc_ns)
+    assert from_file.skipped == 1
+    with pytest.raises(SyncError, match="cannot read the NMEA log"):
+        read_speed_track(tmp_path / "missing.log")
 
 
 def test_gnss_sync_over_loop_url_with_mixed_sentences_and_garbage():
