@@ -29,10 +29,14 @@ sys.path.insert(0, str(ROOT))
 def _true_path_m(caps: Path, capture: str, frame: str, prev_frame: str, cache: dict) -> float:
     """Length of the simulator's trajectory between two camera frames' times, metres."""
     if capture not in cache:
+        from rig.capture import load_rig
+
         traj = np.genfromtxt(caps / capture / "truth" / "trajectory.csv", delimiter=",",
                              skip_header=1)  # fmt: skip
+        # camera stamps -> the LiDAR (GNSS) clock of the trajectory
+        offset = load_rig(caps / capture / "rig.yaml").camera.time_offset_ns
         rows = (caps / capture / "camera" / "timestamps.csv").read_text().splitlines()[1:]
-        stamps = {r.split(",")[0].removesuffix(".png"): int(r.split(",")[1]) for r in rows}
+        stamps = {r.split(",")[0].removesuffix(".png"): int(r.split(",")[1]) - offset for r in rows}
         cache[capture] = (traj, stamps)
     traj, stamps = cache[capture]
     t = np.linspace(stamps[prev_frame], stamps[frame], 11)

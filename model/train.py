@@ -572,7 +572,12 @@ def train(
         )
     if resume and latest is not None:
         state = load_state(latest, dist.device)
-        if state["config"] != cfg.model_dump(mode="json"):
+        # Validated first, so a run saved before a setting existed resumes at its default.
+        try:
+            saved = TrainConfig.model_validate(state["config"]).model_dump(mode="json")
+        except ValueError:
+            saved = None
+        if saved != cfg.model_dump(mode="json"):
             raise ModelError(
                 f"{latest}: saved with a different config; resume with the run's own config.json"
             )

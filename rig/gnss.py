@@ -213,6 +213,8 @@ def speed_track(lines: Iterable[str]) -> SpeedTrack:
         line = line.strip()
         if not line:
             continue
+        if "$" in line:  # garbage before the sentence, as `GnssTimeSync.feed_line` allows
+            line = line[line.rfind("$") :]
         try:
             fix = parse_rmc(line)
         except SyncError:
@@ -242,11 +244,17 @@ def read_speed_track(path: str | Path) -> SpeedTrack:
     return speed_track(text.splitlines())
 
 
-def travelled_m(track: SpeedTrack, t0_ns: np.ndarray, t1_ns: np.ndarray) -> np.ndarray:
+MAX_FIX_GAP_NS = 3_000_000_000  # longer without a fix (a tunnel, void fixes): speed unknown
+
+
+def travelled_m(
+    track: SpeedTrack, t0_ns: np.ndarray, t1_ns: np.ndarray, max_gap_ns: int = MAX_FIX_GAP_NS
+) -> np.ndarray:
     """Distance driven between t0_ns and t1_ns ((M,) int64, Unix ns, either order), metres:
     the integral of the speed, linear between fixes. NaN where an interval is not inside the
-    track's time span (before the first or after the last fix), or the track has fewer than two
-    fixes. -> (M,) float64, >= 0.
+    track's time span (before the first or after the last fix), crosses a gap of more than
+    max_gap_ns between fixes (a straight line through a tunnel's missing fixes is a guess), or
+    the track has fewer than two fixes. -> (M,) float64, >= 0.
 
     The fixes give the vehicle's speed, so on a curve a camera off the rear axle moves slightly
     more or less than this; at road curvatures the difference is well under a per cent."""
@@ -267,8 +275,13 @@ def travelled_m(track: SpeedTrack, t0_ns: np.ndarray, t1_ns: np.ndarray) -> np.n
         slope = (v[k + 1] - v[k]) / dt[k]
         return cum[k] + v[k] * tau + 0.5 * slope * tau**2
 
-    inside = (lo >= t[0]) & (hi <= t[-1])
-    out[inside] = at(hi[inside]) - at(lo[inside])
+    # Fix intervals k_lo..k_hi hold the span; it is unknown if any of them is a long gap.
+    k_lo = np.clip(np.searchsorted(t, lo, side="right") - 1, 0, len(t) - 2)
+    k_hi = np.clip(np.searchsorted(t, hi, side="left") - 1, 0, len(t) - 2)
+    gaps = np.concatenate([[0], np.cumsum(np.diff(t) > max_gap_ns)])
+    bridged = gaps[np.maximum(k_hi, k_lo) + 1] - gaps[k_lo] > 0
+    inside = (lo >= t[0]) & (hi <= t[-1]) & ~bridged
+    out[inside] = np.maximum(at(hi[inside]) - at(lo[inside]), 0.0)  # >= 0 despite rounding
     return out
 
 

@@ -228,8 +228,11 @@ def test_simulated_capture_builds_train_and_test_samples(tiny_capture, tmp_path)
     # The metres driven to each neighbour (the GNSS log's speed over ground) against the
     # simulator's true path between the two frames' times.
     traj = np.genfromtxt(tiny_capture / "truth" / "trajectory.csv", delimiter=",", skip_header=1)
+    from rig.capture import load_rig
+
+    offset = load_rig(tiny_capture / "rig.yaml").camera.time_offset_ns  # camera -> LiDAR clock
     stamps = {
-        row.split(",")[0].removesuffix(".png"): int(row.split(",")[1])
+        row.split(",")[0].removesuffix(".png"): int(row.split(",")[1]) - offset
         for row in (tiny_capture / "camera" / "timestamps.csv").read_text().splitlines()[1:]
     }
 

@@ -280,6 +280,16 @@ def test_stop_and_resume_in_process_equals_one_run(tmp_path):
         )
 
 
+def test_a_run_saved_before_a_setting_existed_resumes_at_its_default(tmp_path):
+    cfg = micro_config(teacher_steps=3, generator_steps=0)
+    train(cfg, SynthSource([0], frames=2), tmp_path / "run", stop_after=2)
+    ck = latest_checkpoint(tmp_path / "run")
+    state = torch.load(ck, weights_only=True)
+    del state["config"]["loss"]["w_travel"]  # a checkpoint from before loss.w_travel
+    torch.save(state, ck)
+    assert train(cfg, SynthSource([0], frames=2), tmp_path / "run", resume=True).exists()
+
+
 def _same(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(torch.equal(v, b[k]) for k, v in a.items())
 

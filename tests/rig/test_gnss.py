@@ -156,6 +156,21 @@ def test_travel_outside_the_fixes_is_unknown():
     assert np.isnan(travelled_m(one, np.array([T0]), np.array([T0]))).all()
 
 
+def test_travel_across_a_long_gap_between_fixes_is_unknown():
+    # fixes at 0, 1, 2 s, then none until 10 s (a tunnel), then 11 s
+    times = [0, 1, 2, 10, 11]
+    track = speed_track([format_rmc(T0 + k * S, 48.0, 11.7, 4.0) for k in times])
+    a = np.array([0.5, 1.9, 2.5, 9.0, 10.2])
+    b = np.array([1.5, 2.0, 3.0, 10.5, 10.8])
+    d = travelled_m(track, (T0 + a * S).astype(np.int64), (T0 + b * S).astype(np.int64))
+    v = 4.0 * MPS_PER_KNOT
+    np.testing.assert_allclose(d[[0, 1, 4]], v * (b - a)[[0, 1, 4]], rtol=1e-9)
+    assert np.isnan(d[[2, 3]]).all()
+    # with a longer allowed gap the straight line is taken
+    wide = travelled_m(track, np.array([T0 + 3 * S]), np.array([T0 + 4 * S]), max_gap_ns=10 * S)
+    np.testing.assert_allclose(wide, v, rtol=1e-9)
+
+
 def test_speed_track_skips_what_is_not_a_usable_fix(tmp_path):
     good = _accelerating_log()
     lines = [
@@ -165,7 +180,7 @@ def test_speed_track_skips_what_is_not_a_usable_fix(tmp_path):
         good[0][:-2] + "00",  # bad checksum
         format_rmc(T0 + 9 * S, 48.0, 11.7, 5.0, valid=False),  # void: no fix
         sentence("GPRMC,072725.00,A,4800.00000,N,01142.00000,E,,90.00,200424,,,A"),  # no speed
-        good[1],
+        "\x00\x7f" + good[1],  # line noise before the sentence is cut off
         good[0],
         good[1],  # a repeated time keeps the first fix
         "",
