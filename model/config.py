@@ -258,8 +258,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "gen_part_input_keep": (0.4, 1.0),
             "w_gen_part": 1.0,
             # LossConfig.w_travel: on the simulated benchmark (held-out streets, ground truth
-            # to 500 m, training seeds 0-3) the pose network's translation went from 1.33x /
-            # 1.37x the true path (seeds 2, 3) to 1.04x / 0.99x, and the teacher with P scaling
+            # to 500 m, training seeds 0-3) the pose network's translation went from 1.32x /
+            # 1.36x the true path (seeds 2, 3) to 1.04x / 0.98x, and the teacher with P scaling
             # outside the input from delta1 0.510 / 0.517 / 0.527 / 0.431 to 0.559 / 0.608 /
             # 0.571 / 0.539; the full model's delta1 there rose on every seed (mean 0.527 ->
             # 0.567), but it no longer beats that stronger teacher on every check (README).
