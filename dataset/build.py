@@ -838,7 +838,10 @@ def plan_capture(
         intr = undistorted_intrinsics(raw_intr)
     offset = int(cap.rig.camera.time_offset_ns)
     lidar_t = np.asarray(frames.timestamps_ns, np.int64) - offset
-    travel = _frame_travel(cap, lidar_t, name, notes)
+    travel = [  # per frame, as the records hold it: None where unknown
+        tuple(float(d) if np.isfinite(d) else None for d in row)
+        for row in _frame_travel(cap, lidar_t, name, notes)
+    ]
     station_of: dict[int, StationRef] = {}
     in_window = np.zeros(len(frames), dtype=bool)
     for spec in cap.rig.stations:
@@ -902,17 +905,13 @@ def plan_capture(
                         T_cam_lidar=T_cl,
                         points_lidar=np.ascontiguousarray(fp.points.xyz, dtype=np.float32),
                         lidar_ok=fp.ok, lidar_covered=fp.covered, station=st,
-                        travel_m=(_finite(travel[i, 0]), _finite(travel[i, 1])),
+                        travel_m=travel[i],
                     )  # fmt: skip
                 if i >= max(wanted, default=-1):
                     break
 
     ids = tuple(store.check_sample_id(v[0]) for v in wanted.values())
     return Plan(ids, tasks, tuple(notes))
-
-
-def _finite(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
 
 
 def _frame_travel(cap, frame_utc_ns: np.ndarray, name: str, notes: list[str]) -> np.ndarray:

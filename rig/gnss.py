@@ -269,19 +269,19 @@ def travelled_m(
     dt = np.diff(t).astype(np.float64) * 1e-9
     cum = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
 
-    def at(x: np.ndarray) -> np.ndarray:
-        k = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
+    def at(x: np.ndarray, k: np.ndarray) -> np.ndarray:  # distance at x, inside interval k
         tau = (x - t[k]).astype(np.float64) * 1e-9
         slope = (v[k + 1] - v[k]) / dt[k]
         return cum[k] + v[k] * tau + 0.5 * slope * tau**2
 
-    # Fix intervals k_lo..k_hi hold the span; it is unknown if any of them is a long gap.
+    # The fix intervals k_lo..k_hi hold the span; it is unknown if any of them is a long gap.
     k_lo = np.clip(np.searchsorted(t, lo, side="right") - 1, 0, len(t) - 2)
     k_hi = np.clip(np.searchsorted(t, hi, side="left") - 1, 0, len(t) - 2)
     gaps = np.concatenate([[0], np.cumsum(np.diff(t) > max_gap_ns)])
     bridged = gaps[np.maximum(k_hi, k_lo) + 1] - gaps[k_lo] > 0
-    inside = (lo >= t[0]) & (hi <= t[-1]) & ~bridged
-    out[inside] = np.maximum(at(hi[inside]) - at(lo[inside]), 0.0)  # >= 0 despite rounding
+    ok = (lo >= t[0]) & (hi <= t[-1]) & ~bridged
+    # >= 0 despite rounding
+    out[ok] = np.maximum(at(hi[ok], k_hi[ok]) - at(lo[ok], k_lo[ok]), 0.0)
     return out
 
 
