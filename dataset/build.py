@@ -262,6 +262,8 @@ class KittiTask:
     image: str  # stored paths, relative to DS
     prev: str | None
     next: str | None
+    # metres driven t-1 -> t and t -> t+1 (OXTS speed), None where unknown
+    travel_m: tuple[float | None, float | None] = (None, None)
 
 
 @dataclass(frozen=True)
@@ -730,6 +732,7 @@ def _build_kitti(task: KittiTask, ds: Path, cfg: BuildConfig, stats: dict) -> st
     image = _copy_image(f.image, ds, task.image, cfg.fsync)
     prev = _neighbour(lambda: _copy_image(f.prev_image, ds, task.prev, cfg.fsync))
     nxt = _neighbour(lambda: _copy_image(f.next_image, ds, task.next, cfg.fsync))
+    travel = (task.travel_m[0] if prev else None, task.travel_m[1] if nxt else None)
     partial_rel, gt_rel = f"partial/{task.sample_id}.tif", f"gt/{task.sample_id}.tif"
     _write_depth(ds, gt_rel, gt, cfg.fsync, stats)
     _write_depth(ds, partial_rel, partial, cfg.fsync, stats)
@@ -745,6 +748,7 @@ def _build_kitti(task: KittiTask, ds: Path, cfg: BuildConfig, stats: dict) -> st
         intrinsics=store.IntrinsicsRecord.of(intr),
         source=store.SourceRecord(kind="kitti", capture=f.drive, frame=f.frame),
         resampling=task.mode,
+        travel_m=None if travel == (None, None) else travel,
         quality={
             "neighbours_dropped": (task.prev is not None and prev is None)
             + (task.next is not None and nxt is None),
@@ -790,6 +794,22 @@ def plan_kitti(root: str | Path, cfg: BuildConfig) -> Plan:
     pairs = kt.frames_by_split(root, {s: Path(p) for s, p in cfg.kitti.split_files.items()})
     tasks: list[KittiTask] = []
     seen: set[str] = set()
+    travel: dict[tuple[str, str, str], dict[str, tuple[float | None, float | None]]] = {}
+    notes: list[str] = []
+
+    def travel_of(f: kt.KittiFrame) -> tuple[float | None, float | None]:
+        key = (f.date, f.drive, f.cam)
+        if key not in travel:
+            try:
+                d = kt.drive_travel(f.drive_dir, f.cam)
+            except kt.KittiError as err:  # as a capture's unreadable GNSS log: a note, not a stop
+                notes.append(f"{err}: no travel distances for {f.date}/{f.drive} image_{f.cam}")
+                d = {}
+            travel[key] = {
+                stem: tuple(float(x) if np.isfinite(x) else None for x in pair)
+                for stem, pair in d.items()
+            }
+        return travel[key].get(f.frame, (None, None))
 
     def stored(path: Path | None, f: kt.KittiFrame) -> str | None:
         if path is None:
@@ -803,8 +823,14 @@ def plan_kitti(root: str | Path, cfg: BuildConfig) -> Plan:
                 continue  # a frame listed twice (in two split files) is built once
             seen.add(sid)
             tasks.append(KittiTask(sid, split, mode, f, stored(f.image, f), stored(f.prev_image, f),
-                                   stored(f.next_image, f)))  # fmt: skip
-    return Plan(tuple(t.sample_id for t in tasks), lambda: iter(tasks))
+                                   stored(f.next_image, f), travel_of(f)))  # fmt: skip
+    blind = [f"{d}/{r} image_{c}" for (d, r, c), v in travel.items()
+             if all(pair == (None, None) for pair in v.values())]  # fmt: skip
+    if blind:
+        notes.append(f"KITTI: {len(blind)} of {len(travel)} drive cameras have no OXTS speed or "
+                     f"timestamps ({', '.join(blind[:3])}{', ...' if len(blind) > 3 else ''}): "
+                     "no travel distances")  # fmt: skip
+    return Plan(tuple(t.sample_id for t in tasks), lambda: iter(tasks), tuple(notes))
 
 
 def plan_capture(

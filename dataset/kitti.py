@@ -7,11 +7,16 @@ Layout read (the depth-completion ground truth merged into the raw tree, as Mono
     ROOT/<date>/<drive>/image_02/data/<frame>.png        (image_03 for the right camera)
     ROOT/<date>/<drive>/velodyne_points/data/<frame>.bin  float32 x, y, z, reflectance
     ROOT/<date>/<drive>/proj_depth/groundtruth/image_02/<frame>.png   (optional) uint16 / 256
+    ROOT/<date>/<drive>/oxts/data/<frame>.txt, oxts/timestamps.txt,
+        image_02/timestamps.txt                                     (optional) speed, times
 
 Ground truth is the improved depth where it exists, else the Velodyne scan projected as the
 KITTI devkit does: P = P_rect_0c @ R_rect_00 @ T_cam0_velo, points with x_velo < 0 dropped,
 pixel = round(u) - 1 (the devkit's MATLAB-born convention, kept so that the projection lines up
 with the official maps), nearest depth wins.
+
+The OXTS packets' speed, integrated between the camera's timestamps, gives each frame's
+distance driven from and to its neighbours (`drive_travel`, the dataset's `travel_m`).
 
 Partial depth (the model's input) is resampled from the ground truth (paper, "KITTI Eigen
 split"): `center` (a centred window), `sparse` (the centred window on a regular grid of every
@@ -186,6 +191,10 @@ class KittiFrame:
     next_image: Path | None
 
     @property
+    def drive_dir(self) -> Path:
+        return self.image.parents[2]
+
+    @property
     def date_dir(self) -> Path:
         return self.image.parents[3]
 
@@ -282,6 +291,92 @@ def frames_by_split(
                 raise KittiError(f"{file}: {date}/{drive} has no frame {index} in image_{cam}")
             out.append((split, frame))
     return out
+
+
+# --- OXTS: the distance driven between frames --------------------------------------------------
+
+OXTS_FIELDS = 30  # lat lon alt roll pitch yaw vn ve vf vl vu ax ... (the devkit's dataformat.txt)
+_OXTS_VELOCITY = slice(8, 11)  # vf, vl, vu: m/s, forward / left / up in the vehicle's frame
+
+
+def read_timestamps(path: str | Path) -> np.ndarray:
+    """A KITTI timestamps.txt (`YYYY-MM-DD HH:MM:SS.fffffffff` per line, line k = file k) ->
+    (N,) int64 ns, read as UTC (KITTI writes local time; only differences are used)."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise KittiError(f"{path}: no such timestamps file") from None
+    try:
+        stamps = np.array([line.strip().replace(" ", "T") for line in lines if line.strip()],
+                          dtype="datetime64[ns]")  # fmt: skip
+    except ValueError as err:
+        raise KittiError(
+            f"{path}: expected 'YYYY-MM-DD HH:MM:SS.fffffffff' lines ({err})"
+        ) from None
+    return stamps.astype(np.int64)
+
+
+def read_oxts_speed(path: str | Path) -> float:
+    """One OXTS packet (oxts/data/<frame>.txt, 30 numbers) -> the vehicle's speed, m/s: the norm
+    of its velocity (vf, vl, vu)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise KittiError(f"{path}: no such OXTS packet") from None
+    try:
+        values = np.array(text.split(), dtype=np.float64)
+    except ValueError:
+        raise KittiError(f"{path}: expected {OXTS_FIELDS} numbers, found {text[:60]!r}") from None
+    if values.size != OXTS_FIELDS:
+        raise KittiError(f"{path}: expected {OXTS_FIELDS} numbers, found {values.size}")
+    speed = float(np.linalg.norm(values[_OXTS_VELOCITY]))
+    if not math.isfinite(speed):
+        raise KittiError(f"{path}: velocity {values[_OXTS_VELOCITY].tolist()} is not finite")
+    return speed
+
+
+def drive_travel(drive_dir: str | Path, cam: str = "02") -> dict[str, tuple[float, float]]:
+    """{frame stem: (metres driven from the previous frame, to the next one)} for the frames of a
+    drive's camera folder, NaN where unknown: the OXTS speed integrated over the camera's
+    timestamps (`rig.gnss.travelled_m`, speed linear between packets, no span across a gap of
+    more than 3 s). The packets are timed by oxts/timestamps.txt, which holds for the synced
+    (one packet per frame) and the unsynced (100 Hz) releases alike. {} when the drive has no
+    oxts folder or either timestamps file is missing; a malformed file is a KittiError.
+
+    The pose network's translation is the chord between the frames, this is the arc; at 10 Hz
+    on a road's curves they differ by well under a per cent."""
+    from rig.gnss import SpeedTrack, travelled_m
+
+    drive_dir = Path(drive_dir)
+    oxts_dir, img_dir = drive_dir / "oxts", drive_dir / f"image_{cam}"
+    if not (oxts_dir / "timestamps.txt").is_file() or not (img_dir / "timestamps.txt").is_file():
+        return {}
+    oxts_t = read_timestamps(oxts_dir / "timestamps.txt")
+    packets = [(int(p.stem), p) for p in sorted((oxts_dir / "data").glob("*.txt"))
+               if p.stem.isdigit() and int(p.stem) < len(oxts_t)]  # fmt: skip
+    if len(packets) < 2:
+        return {}
+    t = oxts_t[[k for k, _ in packets]]
+    v = np.array([read_oxts_speed(p) for _, p in packets])
+    order = np.argsort(t, kind="stable")
+    t, v = t[order], v[order]
+    first = np.concatenate([[True], np.diff(t) > 0])  # a repeated time keeps its first packet
+    track = SpeedTrack(t[first], v[first])
+    cam_t = read_timestamps(img_dir / "timestamps.txt")
+    if not len(cam_t):
+        return {}
+    stems = [p.stem for p in sorted((img_dir / "data").glob("*.png"))]
+    idx = np.array([int(s) if s.isdigit() else -1 for s in stems], dtype=np.int64)
+    known = (idx >= 0) & (idx < len(cam_t))
+    times = np.where(known, cam_t[np.clip(idx, 0, len(cam_t) - 1)], 0)
+    step = np.full(max(len(stems) - 1, 0), np.nan)
+    both = known[:-1] & known[1:]
+    step[both] = travelled_m(track, times[:-1][both], times[1:][both])
+    prev = np.concatenate([[np.nan], step])
+    nxt = np.concatenate([step, [np.nan]])
+    return {s: (float(a), float(b)) for s, a, b in zip(stems, prev, nxt)}
 
 
 # --- resampling (the paper's four modes) -------------------------------------------------------

@@ -29,6 +29,7 @@ from tests.dataset.test_kitti import (
     P_rect,
     make_kitti_tree,
     reference_projection,
+    write_oxts,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -86,6 +87,31 @@ def test_kitti_build_counts_modes_and_ground_truth(tmp_path):
     np.testing.assert_allclose(gt0, want, rtol=1e-6)
     assert store.read_split(tmp_path / "ds", "test")[0].startswith(f"{DRIVE}_0000000002_02")
     assert (tmp_path / "ds" / "card.md").is_file()
+
+
+def test_kitti_build_records_the_oxts_travel(tmp_path):
+    cfg = _cfg(kitti=KittiConfig(modes=("center",)))
+    root, _ = make_kitti_tree(tmp_path / "kitti", n_frames=4)
+    s = build_dataset(tmp_path / "blind", kitti=root, cfg=cfg)
+    assert all(r.travel_m is None for r in store.DatasetReader(tmp_path / "blind").records)
+    assert any("1 of 1 drive cameras have no OXTS" in n for n in s.notes)
+    drive = root / DATE / DRIVE
+    t0 = 1_317_042_145_000_000_000
+    write_oxts(drive, [t0 + k * 100_000_000 for k in range(4)], [(10.0, 0.0, 0.0)] * 4)
+    s = build_dataset(tmp_path / "ds", kitti=root, cfg=cfg)
+    assert not s.notes
+    travel = {r.source.frame: r.travel_m for r in store.DatasetReader(tmp_path / "ds").records}
+    assert travel == {
+        "0000000000": (None, pytest.approx(1.0)),
+        "0000000001": (pytest.approx(1.0), pytest.approx(1.0)),
+        "0000000002": (pytest.approx(1.0), pytest.approx(1.0)),
+        "0000000003": (pytest.approx(1.0), None),
+    }
+    # A corrupt packet costs the drive its distances, not the build.
+    (drive / "oxts" / "data" / "0000000002.txt").write_text("garbage")
+    s = build_dataset(tmp_path / "bad", kitti=root, cfg=cfg)
+    assert s.built == 4 and any("0000000002.txt: expected 30 numbers" in n for n in s.notes)
+    assert all(r.travel_m is None for r in store.DatasetReader(tmp_path / "bad").records)
 
 
 def test_rerun_is_idempotent_and_bad_inputs_are_counted(tmp_path):

@@ -176,6 +176,7 @@ def test_layout_and_split_files(tmp_path):
     assert [f.groundtruth is not None for f in frames] == [False, True, True, True, False, False]
     assert all(f.velodyne is not None for f in frames)
     assert frames[2].date_dir == root / DATE
+    assert frames[2].drive_dir == root / DATE / DRIVE
     pairs = kt.frames_by_split(root, splits)
     assert [(s, f.frame) for s, f in pairs] == [
         ("train", "0000000000"), ("train", "0000000001"), ("train", "0000000003"),
@@ -241,3 +242,114 @@ def test_resample_keeps_the_window_and_the_sparse_grid():
     assert (sparse > 0).sum() == 5 * 5
     with pytest.raises(KittiError, match="stride"):
         kt.resample(gt, "sparse", window, stride=0)
+
+
+# --- OXTS travel -------------------------------------------------------------------------------
+
+T0_NS = 1_317_042_145_000_000_000  # 2011-09-26 13:02:25 read as UTC
+
+
+def _stamp(ns: int) -> str:
+    """ns since the epoch -> KITTI's 'YYYY-MM-DD HH:MM:SS.fffffffff'."""
+    return str(np.datetime64(int(ns), "ns")).replace("T", " ")
+
+
+def write_oxts(drive, times_ns, velocities, cam="02", cam_times_ns=None) -> None:
+    """oxts/data/<k>.txt packets (30 numbers each; the velocity (vf, vl, vu) in fields 8-10, the
+    rest plausible filler) with oxts/timestamps.txt, and image_<cam>/timestamps.txt
+    (default: the packets' times, as in KITTI's synced release)."""
+    (drive / "oxts" / "data").mkdir(parents=True, exist_ok=True)
+    for k, vel in enumerate(velocities):
+        row = [49.01, 8.43, 116.4, 0.03, -0.01, 1.2, 3.0, 4.0, *vel] + [0.01] * 19
+        (drive / "oxts" / "data" / f"{k:010d}.txt").write_text(" ".join(f"{v:.6f}" for v in row))
+    (drive / "oxts" / "timestamps.txt").write_text("".join(f"{_stamp(t)}\n" for t in times_ns))
+    cam_times = times_ns if cam_times_ns is None else cam_times_ns
+    (drive / f"image_{cam}").mkdir(parents=True, exist_ok=True)
+    (drive / f"image_{cam}" / "timestamps.txt").write_text(
+        "".join(f"{_stamp(t)}\n" for t in cam_times)
+    )
+
+
+def test_read_timestamps_keeps_nanoseconds_and_refuses_garbage(tmp_path):
+    p = tmp_path / "timestamps.txt"
+    p.write_text("2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.074389445\n\n")
+    t = kt.read_timestamps(p)
+    assert t.dtype == np.int64 and t[1] - t[0] == 110_000_000
+    assert t[0] == T0_NS + 964_389_445
+    p.write_text("2011-09-26 13:02:25.9\nnot a time\n")
+    with pytest.raises(KittiError, match="expected 'YYYY-MM-DD"):
+        kt.read_timestamps(p)
+    with pytest.raises(KittiError, match="no such timestamps file"):
+        kt.read_timestamps(tmp_path / "missing.txt")
+
+
+def test_read_oxts_speed_is_the_velocity_norm_and_refuses_bad_packets(tmp_path):
+    drive = tmp_path / "d"
+    write_oxts(drive, [T0_NS], [(3.0, 0.4, -1.2)])
+    p = drive / "oxts" / "data" / "0000000000.txt"
+    assert kt.read_oxts_speed(p) == pytest.approx(math.sqrt(9 + 0.16 + 1.44))
+    text = p.read_text()
+    p.write_text(text.rsplit(" ", 1)[0])  # 29 numbers
+    with pytest.raises(KittiError, match="expected 30 numbers, found 29"):
+        kt.read_oxts_speed(p)
+    fields = text.split()
+    p.write_text(" ".join([*fields[:3], "x", *fields[4:]]))
+    with pytest.raises(KittiError, match=r"expected 30 numbers, found '49\.01"):
+        kt.read_oxts_speed(p)
+    p.write_text(" ".join([*fields[:8], "nan", *fields[9:]]))  # vf
+    with pytest.raises(KittiError, match="not finite"):
+        kt.read_oxts_speed(p)
+    with pytest.raises(KittiError, match="no such OXTS packet"):
+        kt.read_oxts_speed(drive / "oxts" / "data" / "0000000009.txt")
+
+
+def test_drive_travel_integrates_the_speed_between_camera_frames(tmp_path):
+    root, _ = make_kitti_tree(tmp_path, n_frames=6)
+    drive = root / DATE / DRIVE
+    assert kt.drive_travel(drive) == {}  # no oxts folder: unknown, not an error
+    # Synced release: one packet a frame, 0.1 s apart; speed ramps 10 -> 15 m/s (a = 10 m/s^2),
+    # all forward except a sideways and vertical part in packet 2.
+    times = [T0_NS + k * 100_000_000 for k in range(6)]
+    vel = [(10.0 + k, 0.0, 0.0) for k in range(6)]
+    vel[2] = (12.0 * 0.6, 12.0 * 0.8, 0.0)  # the same 12 m/s, not all forward
+    write_oxts(drive, times, vel)
+    travel = kt.drive_travel(drive)
+    assert list(travel) == [f"{i:010d}" for i in range(6)]
+    # Linear speed between packets: each step is the trapezoid 0.1 * (v_k + v_k+1) / 2.
+    steps = [0.1 * (10.0 + k + 10.0 + k + 1) / 2 for k in range(5)]
+    assert math.isnan(travel["0000000000"][0]) and math.isnan(travel["0000000005"][1])
+    for i in range(1, 6):
+        assert travel[f"{i:010d}"][0] == pytest.approx(steps[i - 1])
+    for i in range(5):
+        assert travel[f"{i:010d}"][1] == pytest.approx(steps[i])
+    # The camera timed 50 ms after the packets: the last frame lies beyond the last packet.
+    write_oxts(drive, times, vel, cam_times_ns=[t + 50_000_000 for t in times])
+    late = kt.drive_travel(drive)
+    assert late["0000000001"][0] == pytest.approx(0.1 * 11.0)  # 10.5 -> 11.5 m/s
+    assert math.isnan(late["0000000004"][1]) and math.isnan(late["0000000005"][0])
+    # A camera frame with no timestamp line is unknown on both of its sides.
+    write_oxts(drive, times, vel, cam_times_ns=times[:4])
+    short = kt.drive_travel(drive)
+    assert math.isnan(short["0000000003"][1]) and math.isnan(short["0000000004"][0])
+    assert short["0000000003"][0] == pytest.approx(steps[2])
+    (drive / "image_02" / "timestamps.txt").unlink()
+    assert kt.drive_travel(drive) == {}
+
+
+def test_drive_travel_reads_the_unsynced_100_hz_packets(tmp_path):
+    root, _ = make_kitti_tree(tmp_path, n_frames=3)
+    drive = root / DATE / DRIVE
+    # 100 Hz packets at a constant 8 m/s; the camera's 10 Hz frames fall between packets.
+    times = [T0_NS + k * 10_000_000 for k in range(31)]
+    cam = [T0_NS + 3_000_000 + k * 100_000_000 for k in range(3)]
+    write_oxts(drive, times, [(8.0, 0.0, 0.0)] * 31, cam_times_ns=cam)
+    travel = kt.drive_travel(drive)
+    assert travel["0000000001"] == pytest.approx((0.8, 0.8))
+    # A gap of more than 3 s between packets is not bridged.
+    times[20:] = [t + 4_000_000_000 for t in times[20:]]
+    write_oxts(drive, times, [(8.0, 0.0, 0.0)] * 31, cam_times_ns=cam)
+    gap = kt.drive_travel(drive)
+    assert gap["0000000001"][0] == pytest.approx(0.8) and math.isnan(gap["0000000001"][1])
+    (drive / "oxts" / "data" / "0000000005.txt").write_text("1 2 3")
+    with pytest.raises(KittiError, match=r"0000000005\.txt: expected 30 numbers, found 3"):
+        kt.drive_travel(drive)
