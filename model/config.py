@@ -229,11 +229,16 @@ PRESETS: dict[str, dict[str, Any]] = {
         "optim": {"lr": 5e-4, "disc_lr": 2e-4, "teacher_steps": 150, "generator_steps": 200},
     },
     # A run that fits a 2-core CPU in under an hour. A generator step costs ~3 teacher steps
-    # (five stage crops, two discriminator passes): bench/bench_model.py, one thread, load ~2:
-    # 0.94 s and 2.8 s a step, 37.5 min for 1200 + 400 steps without data loading; the
-    # simulated benchmark's half-length run (600 + 150 steps, data loading included) took 21.1
-    # min of CPU, which extrapolates to ~48 min for these steps. 1500 + 500 steps (the first
-    # setting) extrapolated to 71 min.
+    # (five stage crops, two discriminator passes; bench/bench_model.py, one thread, load ~2:
+    # 0.94 s and 2.8 s a step). On the simulated benchmark alone with two threads, data loading
+    # included, the teacher phase's 1200 steps took 13.1 min and the generator phase 12.8 min
+    # per 400 steps, so these 1200 + 800 steps take ~39 min.
+    # 800 generator steps instead of 400: the generator's L_part was still falling (0.18 -> 0.11
+    # over the 400). Each seed's generator trained again for 800 steps on its 400-step run's
+    # teacher (training seeds 0-3, held-out streets, ground truth to 500 m): outside the input
+    # the kept full model's RMSE went from 0.82 / 0.83 / 0.92 / 0.86x MonoDepth2-P's to 0.84 /
+    # 0.81 / 0.85 / 0.81x, the paper's full model's from 0.81 / 0.86 / 0.89 / 0.86x to 0.84 /
+    # 0.83 / 0.86 / 0.81x, and the benchmark passes on seeds 0 and 3 (none did at 400; README).
     "cpu": {
         "checkpoint_every": 200,
         "model": {
@@ -266,7 +271,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             # Off in "paper" (not in the paper).
             "w_travel": 0.1,
         },
-        "optim": {"lr": 3e-4, "disc_lr": 1e-4, "teacher_steps": 1200, "generator_steps": 400},
+        "optim": {"lr": 3e-4, "disc_lr": 1e-4, "teacher_steps": 1200, "generator_steps": 800},
     },
     # The paper's setting for a GPU.
     "paper": {
