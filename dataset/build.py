@@ -349,7 +349,7 @@ def _build_lead(task: LeadTask, ds: Path, cfg: BuildConfig, stats: dict) -> stor
         "lidar_covered": bool(task.lidar_covered),
         "partial_pixels": int((partial > 0).sum()),
     }
-    travel = (task.travel_m[0] if prev else None, task.travel_m[1] if nxt else None)
+    travel = _neighbour_travel(task.travel_m, prev, nxt)
     partial_rel = f"partial/{task.sample_id}.tif"
     gt_rel = None
     if task.station is not None:
@@ -367,7 +367,7 @@ def _build_lead(task: LeadTask, ds: Path, cfg: BuildConfig, stats: dict) -> stor
         prev_image=prev,
         next_image=nxt,
         intrinsics=store.IntrinsicsRecord.of(task.intrinsics),
-        travel_m=None if travel == (None, None) else travel,
+        travel_m=travel,
         source=store.SourceRecord(
             kind="lead",
             capture=task.capture,
@@ -732,7 +732,7 @@ def _build_kitti(task: KittiTask, ds: Path, cfg: BuildConfig, stats: dict) -> st
     image = _copy_image(f.image, ds, task.image, cfg.fsync)
     prev = _neighbour(lambda: _copy_image(f.prev_image, ds, task.prev, cfg.fsync))
     nxt = _neighbour(lambda: _copy_image(f.next_image, ds, task.next, cfg.fsync))
-    travel = (task.travel_m[0] if prev else None, task.travel_m[1] if nxt else None)
+    travel = _neighbour_travel(task.travel_m, prev, nxt)
     partial_rel, gt_rel = f"partial/{task.sample_id}.tif", f"gt/{task.sample_id}.tif"
     _write_depth(ds, gt_rel, gt, cfg.fsync, stats)
     _write_depth(ds, partial_rel, partial, cfg.fsync, stats)
@@ -748,7 +748,7 @@ def _build_kitti(task: KittiTask, ds: Path, cfg: BuildConfig, stats: dict) -> st
         intrinsics=store.IntrinsicsRecord.of(intr),
         source=store.SourceRecord(kind="kitti", capture=f.drive, frame=f.frame),
         resampling=task.mode,
-        travel_m=None if travel == (None, None) else travel,
+        travel_m=travel,
         quality={
             "neighbours_dropped": (task.prev is not None and prev is None)
             + (task.next is not None and nxt is None),
@@ -805,10 +805,7 @@ def plan_kitti(root: str | Path, cfg: BuildConfig) -> Plan:
             except kt.KittiError as err:  # as a capture's unreadable GNSS log: a note, not a stop
                 notes.append(f"{err}: no travel distances for {f.date}/{f.drive} image_{f.cam}")
                 d = {}
-            travel[key] = {
-                stem: tuple(float(x) if np.isfinite(x) else None for x in pair)
-                for stem, pair in d.items()
-            }
+            travel[key] = {stem: _travel_pair(pair) for stem, pair in d.items()}
         return travel[key].get(f.frame, (None, None))
 
     def stored(path: Path | None, f: kt.KittiFrame) -> str | None:
@@ -864,10 +861,7 @@ def plan_capture(
         intr = undistorted_intrinsics(raw_intr)
     offset = int(cap.rig.camera.time_offset_ns)
     lidar_t = np.asarray(frames.timestamps_ns, np.int64) - offset
-    travel = [  # per frame, as the records hold it: None where unknown
-        tuple(float(d) if np.isfinite(d) else None for d in row)
-        for row in _frame_travel(cap, lidar_t, name, notes)
-    ]
+    travel = [_travel_pair(row) for row in _frame_travel(cap, lidar_t, name, notes)]
     station_of: dict[int, StationRef] = {}
     in_window = np.zeros(len(frames), dtype=bool)
     for spec in cap.rig.stations:
@@ -938,6 +932,21 @@ def plan_capture(
 
     ids = tuple(store.check_sample_id(v[0]) for v in wanted.values())
     return Plan(ids, tasks, tuple(notes))
+
+
+def _travel_pair(row) -> tuple[float | None, float | None]:
+    """(2,) metres to the previous and the next frame, NaN = unknown -> the tuple the records
+    hold, None where unknown."""
+    return tuple(float(d) if np.isfinite(d) else None for d in row)
+
+
+def _neighbour_travel(
+    travel_m: tuple[float | None, float | None], prev: str | None, nxt: str | None
+) -> tuple[float | None, float | None] | None:
+    """A sample's `SampleRecord.travel_m`: a distance only towards a neighbour the sample kept
+    (its image was copied), and None when neither is known."""
+    pair = (travel_m[0] if prev else None, travel_m[1] if nxt else None)
+    return None if pair == (None, None) else pair
 
 
 def _frame_travel(cap, frame_utc_ns: np.ndarray, name: str, notes: list[str]) -> np.ndarray:
