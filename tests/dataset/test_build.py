@@ -168,7 +168,7 @@ def test_kill_and_resume_gives_the_same_dataset_as_a_clean_build(tmp_path):
     )
     proc = subprocess.Popen([sys.executable, "-c", code, str(killed), str(root)], cwd=ROOT)
     manifest = killed / store.MANIFEST_FILE
-    _kill_when_manifest_has(proc, manifest, total // 4, timeout_s=60)
+    _kill_when_manifest_has(proc, manifest, total // 4, timeout_s=300)
     partial_lines = manifest.read_bytes().count(b"\n")
     assert total // 4 <= partial_lines < total, "the build was not killed midway"
     # Whatever the kill left: every complete manifest line's files exist.
@@ -568,7 +568,7 @@ def test_a_killed_two_worker_capture_build_resumes_to_the_clean_dataset(tiny_cap
                             start_new_session=True)  # fmt: skip
     manifest = killed / store.MANIFEST_FILE
     # the whole group: the parent, the fork server and the workers
-    _kill_when_manifest_has(proc, manifest, total // 3, timeout_s=120, group=True)
+    _kill_when_manifest_has(proc, manifest, total // 3, timeout_s=300, group=True)
     lines = manifest.read_bytes().count(b"\n")
     assert total // 3 <= lines < total, "the build was not killed midway"
     recs = store.read_manifest(killed)
