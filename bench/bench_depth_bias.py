@@ -1,0 +1,135 @@
+"""Where a trained teacher's depth is biased: by ground-truth depth band, the teacher's depth
+and the teacher scaled by the partial depth (s D_t, MonoDepth2-P) against the ground truth, and
+the network-size partial depth it is given against the ground truth of the same cells.
+
+    .venv/bin/python bench/bench_depth_bias.py RUN/model.pt DS [--captures s11,s12,s13]
+        [--stride 6]
+
+For every scored frame (of the listed captures, every --stride-th) and band, the median of
+log(x / GT) over the band's valid ground-truth pixels is taken; the table prints exp of the
+median over frames (1 = unbiased, 0.8 = 20 % too near). Rows:
+
+- returns (full res): the partial depth against the ground truth at the same pixels;
+- returns (network): `model.data.resize_sparse_depth` (the nearest return per network cell)
+  against the median ground truth of the cell: what pooling adds to the input's bias;
+- D_t, s D_t: the teacher's depth, upsampled to the image as `lead-eval` does, and scaled by
+  s = `model.ppg.teacher_scale` (the MonoDepth2-P row's P scaling).
+
+The median s over the frames is printed too. This is the measurement behind the closing note
+of the session that found the teacher compressing depth beyond 60 m (seed-1 and seed-2 runs of
+the `cpu` preset).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+BANDS = ((0, 15), (15, 30), (30, 60), (60, 120), (120, 500))  # metres, (lo, hi]
+ROWS = ("returns (full res)", "returns (network)", "D_t", "s D_t")
+
+
+def cell_median_gt(gt: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(h, w) metres, 0 = invalid -> (height, width): the median of the valid pixels whose
+    centre lands in each cell (the cells of `resize_sparse_depth`), 0 where none does."""
+    h, w = gt.shape
+    v, u = np.nonzero(gt > 0)
+    ty = np.minimum(((v + 0.5) * height / h).astype(np.int64), height - 1)
+    tx = np.minimum(((u + 0.5) * width / w).astype(np.int64), width - 1)
+    cell = ty * width + tx
+    order = np.lexsort((gt[v, u], cell))  # by cell, then by depth
+    cell, vals = cell[order], gt[v, u][order]
+    starts = np.r_[0, np.flatnonzero(np.diff(cell)) + 1]
+    counts = np.diff(np.r_[starts, len(cell)])
+    lo = vals[starts + (counts - 1) // 2]
+    hi = vals[starts + counts // 2]
+    out = np.zeros(height * width, np.float32)
+    out[cell[starts]] = (lo + hi) / 2
+    return out.reshape(height, width)
+
+
+def band_biases(pred: np.ndarray, gt: np.ndarray) -> list[float]:
+    """Per band, the median log(pred / gt) over the pixels where both are positive (NaN: under
+    20 pixels)."""
+    ok = (pred > 0) & (gt > 0)
+    out = []
+    for lo, hi in BANDS:
+        m = ok & (gt > lo) & (gt <= hi)
+        out.append(float(np.median(np.log(pred[m] / gt[m]))) if m.sum() >= 20 else np.nan)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", type=Path, help="a lead-train model.pt or step_*.pt")
+    ap.add_argument("dataset", type=Path, help="a lead-build-dataset folder")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--captures", default="s11,s12,s13", help="source captures to score")
+    ap.add_argument("--stride", type=int, default=6, help="every k-th frame (near-duplicates)")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    if args.stride < 1:
+        raise SystemExit(f"bench_depth_bias: --stride must be >= 1, got {args.stride}")
+
+    import cv2
+    import torch
+    from rich.progress import track
+
+    from dataset.store import DatasetReader
+    from model.data import SubsetSource, resize_sparse_depth
+    from model.inference import load_checkpoint, to_network
+    from model.ppg import teacher_scale
+    from rig.errors import LeadError
+
+    torch.set_num_threads(args.threads)
+    try:
+        model = load_checkpoint(args.checkpoint)
+        reader = DatasetReader(args.dataset, args.split)
+    except (LeadError, OSError) as err:
+        raise SystemExit(f"bench_depth_bias: {err}") from None
+    caps = {c for c in args.captures.split(",") if c}
+    keep = [i for i, r in enumerate(reader.records) if not caps or r.source.capture in caps]
+    source = SubsetSource(reader, keep[:: args.stride])
+    if len(source) == 0:
+        raise SystemExit(f"bench_depth_bias: no {args.split} frame of captures {sorted(caps)}")
+    height, width = model.config.data.height, model.config.data.width
+    biases, scales = {r: [] for r in ROWS}, []
+    with torch.no_grad():
+        for j in track(range(len(source)), description="frames", transient=True):
+            sample = source.sample(j)
+            if sample.gt is None:
+                continue
+            gt = np.nan_to_num(sample.gt.astype(np.float32))
+            part = np.nan_to_num(sample.partial_depth.astype(np.float32))
+            rgb, part_t = to_network(model, sample.image, sample.partial_depth)
+            teacher = model.teacher(rgb, part_t)[0]
+            s = float(teacher_scale(teacher, part_t)[0])
+            d_t = cv2.resize(teacher[0, 0].float().cpu().numpy(), gt.shape[::-1],
+                             interpolation=cv2.INTER_LINEAR)  # fmt: skip
+            scales.append(s)
+            biases["returns (full res)"].append(band_biases(part, gt))
+            pooled = resize_sparse_depth(part, height, width)
+            biases["returns (network)"].append(
+                band_biases(pooled, cell_median_gt(gt, height, width))
+            )
+            biases["D_t"].append(band_biases(d_t, gt))
+            biases["s D_t"].append(band_biases(s * d_t, gt))
+    if not scales:
+        raise SystemExit("bench_depth_bias: no scored frame has ground truth")
+    print(f"{args.checkpoint}: {len(scales)} frames; s median {np.median(scales):.3f}")
+    print(f"{'':<20}" + "".join(f"{f'{lo}-{hi} m':>11}" for lo, hi in BANDS))
+    for row in ROWS:
+        with np.errstate(all="ignore"):
+            med = np.exp(np.nanmedian(np.array(biases[row]), axis=0))
+        print(f"{row:<20}" + "".join(f"{m:>11.3f}" for m in med))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
