@@ -3,7 +3,7 @@ and the teacher scaled by the partial depth (s D_t, MonoDepth2-P) against the gr
 the network-size partial depth it is given against the ground truth of the same cells.
 
     .venv/bin/python bench/bench_depth_bias.py RUN/model.pt DS [--captures s11,s12,s13]
-        [--stride 6]
+        [--stride 6] [--generator]
 
 For every scored frame (of the listed captures, every --stride-th) and band, the median of
 log(x / GT) over the band's valid ground-truth pixels is taken; the table prints exp of the
@@ -15,9 +15,16 @@ median over frames (1 = unbiased, 0.8 = 20 % too near). Rows:
 - D_t, s D_t: the teacher's depth, upsampled to the image as `lead-eval` does, and scaled by
   s = `model.ppg.teacher_scale` (the MonoDepth2-P row's P scaling).
 
-The median s over the frames is printed too. This is the measurement behind the closing note
-of the session that found the teacher compressing depth beyond 60 m (seed-1 and seed-2 runs of
-the `cpu` preset).
+The median s over the frames is printed too. With --generator a second table compares, at the
+network cells that hold a return and by the return's depth, what each propagation makes of the
+return it is given (the paper's compositions, without `keep_measured`): s D_t, STN+PPG (the
+mean of the generator's samples) and STN+PPG+PDC, as the median ratio to the return and the
+fraction within 25 % of it (delta1 against the return). The generator's dropout masks are
+drawn from a fixed seed, so a rerun prints the same figures.
+
+These are the measurements behind the closing notes of the sessions that found the teacher
+compressing depth beyond 60 m (seed-1 and seed-2 runs of the `cpu` preset) and the generator's
+mean as far from the far returns it is given as the scaled teacher is.
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ sys.path.insert(0, str(ROOT))
 
 BANDS = ((0, 15), (15, 30), (30, 60), (60, 120), (120, 500))  # metres, (lo, hi]
 ROWS = ("returns (full res)", "returns (network)", "D_t", "s D_t")
+AT_RETURNS = ("s D_t", "STN+PPG", "STN+PPG+PDC")  # the second table's rows (--generator)
 
 
 def cell_median_gt(gt: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -65,6 +73,18 @@ def band_biases(pred: np.ndarray, gt: np.ndarray) -> list[float]:
     return out
 
 
+def band_fidelity(pred: np.ndarray, ret: np.ndarray) -> list[tuple[int, int]]:
+    """Per band of the return's depth, (cells within 25 % of the return, cells) over the cells
+    where both are positive; pooled over frames by the caller."""
+    ok = (pred > 0) & (ret > 0)
+    ratio = np.where(ok, pred / np.where(ok, ret, 1), 1)
+    good = np.maximum(ratio, 1 / ratio) < 1.25
+    return [
+        (int((good & m).sum()), int(m.sum()))
+        for m in (ok & (ret > lo) & (ret <= hi) for lo, hi in BANDS)
+    ]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path, help="a lead-train model.pt or step_*.pt")
@@ -73,6 +93,7 @@ def main() -> int:
     ap.add_argument("--captures", default="s11,s12,s13", help="source captures to score")
     ap.add_argument("--stride", type=int, default=6, help="every k-th frame (near-duplicates)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--generator", action="store_true", help="also the propagations at the returns")
     args = ap.parse_args()
     if args.stride < 1:
         raise SystemExit(f"bench_depth_bias: --stride must be >= 1, got {args.stride}")
@@ -83,11 +104,12 @@ def main() -> int:
 
     from dataset.store import DatasetReader
     from model.data import SubsetSource, resize_sparse_depth
-    from model.inference import load_checkpoint, to_network
+    from model.inference import load_checkpoint, predict_network, to_network
     from model.ppg import teacher_scale
     from rig.errors import LeadError
 
     torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
     try:
         model = load_checkpoint(args.checkpoint)
         reader = DatasetReader(args.dataset, args.split)
@@ -100,6 +122,8 @@ def main() -> int:
         raise SystemExit(f"bench_depth_bias: no {args.split} frame of captures {sorted(caps)}")
     height, width = model.config.data.height, model.config.data.width
     biases, scales = {r: [] for r in ROWS}, []
+    at_ret = {r: [] for r in AT_RETURNS}
+    fid = {r: np.zeros((len(BANDS), 2), np.int64) for r in AT_RETURNS}
     with torch.no_grad():
         for j in track(range(len(source)), description="frames", transient=True):
             sample = source.sample(j)
@@ -120,6 +144,17 @@ def main() -> int:
             )
             biases["D_t"].append(band_biases(d_t, gt))
             biases["s D_t"].append(band_biases(s * d_t, gt))
+            if args.generator:
+                out = predict_network(model, rgb, part_t, ("mean", "pdc"), keep=False)
+                ret = part_t[0, 0].cpu().numpy()
+                nets = {
+                    "s D_t": s * teacher[0, 0].float().cpu().numpy(),
+                    "STN+PPG": out["mean"][0][0, 0].float().cpu().numpy(),
+                    "STN+PPG+PDC": out["pdc"][0][0, 0].float().cpu().numpy(),
+                }
+                for row, pred in nets.items():
+                    at_ret[row].append(band_biases(pred, ret))
+                    fid[row] += np.array(band_fidelity(pred, ret))
     if not scales:
         raise SystemExit("bench_depth_bias: no scored frame has ground truth")
     print(f"{args.checkpoint}: {len(scales)} frames; s median {np.median(scales):.3f}")
@@ -128,6 +163,16 @@ def main() -> int:
         with np.errstate(all="ignore"):
             med = np.exp(np.nanmedian(np.array(biases[row]), axis=0))
         print(f"{row:<20}" + "".join(f"{m:>11.3f}" for m in med))
+    if args.generator:
+        print("at the returns (network cells, by the return's depth): median ratio / delta1")
+        print(f"{'':<20}" + "".join(f"{f'{lo}-{hi} m':>15}" for lo, hi in BANDS))
+        for row in AT_RETURNS:
+            with np.errstate(all="ignore"):
+                med = np.exp(np.nanmedian(np.array(at_ret[row]), axis=0))
+            d1 = fid[row][:, 0] / np.maximum(fid[row][:, 1], 1)
+            print(f"{row:<20}" + "".join(f"{m:>8.3f} /{d:.2f}" for m, d in zip(med, d1)))
+        n = fid["s D_t"][:, 1]
+        print(f"{'cells':<20}" + "".join(f"{k:>15d}" for k in n))
     return 0
 
 
