@@ -265,7 +265,13 @@ def main() -> int:
     from model.data import SubsetSource, with_neighbours
     from model.evaluate import evaluate, write_outputs
     from model.inference import load_checkpoint
-    from model.train import latest_checkpoint, train
+    from model.train import (
+        RESUME_FREE_KEYS,
+        config_changes,
+        describe_changes,
+        latest_checkpoint,
+        train,
+    )
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -311,8 +317,12 @@ def main() -> int:
         resume = latest_checkpoint(run) is not None
         if resume and (run / "config.json").exists():
             saved = json.loads((run / "config.json").read_text())
-            if saved != cfg.model_dump(mode="json"):
-                raise SystemExit(f"bench_lead: {run} holds a run of another config; pick --run")
+            differ = config_changes(cfg.model_dump(mode="json"), saved, RESUME_FREE_KEYS)
+            if differ:
+                raise SystemExit(
+                    f"bench_lead: {run} holds a run of another config "
+                    f"({describe_changes(differ)}); pick --run"
+                )
         total = cfg.optim.teacher_steps + cfg.optim.generator_steps
         last = [time.perf_counter()]
 

@@ -104,6 +104,13 @@ GENERATOR_PHASE_KEYS = frozenset(
 )
 
 
+# The settings of the machine and of the run's bookkeeping, which do not change what a step
+# computes: a killed run may resume with other values (more threads, another loader, a GPU).
+RESUME_FREE_KEYS = frozenset(
+    {"device", "threads", "data.num_workers", "log_every", "checkpoint_every", "keep_checkpoints"}
+)
+
+
 class LeadModels(nn.Module):
     """All trained networks: teacher (STN), pose, generator (PPG) and one discriminator per stage."""
 
@@ -455,6 +462,20 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def config_changes(ours: dict, theirs: dict, free: frozenset[str]) -> list[str]:
+    """The dotted keys outside `free` where two config dumps (`model_dump(mode="json")`)
+    differ, sorted, each as "key (theirs there, ours here)"."""
+    a, b = _flat(ours), _flat(theirs)
+    keys = sorted(k for k in a.keys() | b.keys() if k not in free and a.get(k) != b.get(k))
+    return [f"{k} ({b.get(k)!r} there, {a.get(k)!r} here)" for k in keys]
+
+
+def describe_changes(changes: list[str]) -> str:
+    """The first four of `config_changes`, and how many more."""
+    more = f" and {len(changes) - 4} more" if len(changes) > 4 else ""
+    return ", ".join(changes[:4]) + more
+
+
 def load_teacher(
     path: Path | str, cfg: TrainConfig, device: torch.device | str = "cpu"
 ) -> tuple[dict, dict, int]:
@@ -473,14 +494,13 @@ def load_teacher(
         src = TrainConfig.model_validate(state.get("config"))
     except ValueError as err:
         raise ModelError(f"{path}: its config is not valid ({err})") from None
-    ours, theirs = _flat(cfg.model_dump(mode="json")), _flat(src.model_dump(mode="json"))
-    differ = sorted(k for k in ours if k not in GENERATOR_PHASE_KEYS and ours[k] != theirs.get(k))
+    differ = config_changes(
+        cfg.model_dump(mode="json"), src.model_dump(mode="json"), GENERATOR_PHASE_KEYS
+    )
     if differ:
-        shown = ", ".join(f"{k} ({theirs.get(k)!r} there, {ours[k]!r} here)" for k in differ[:4])
-        more = f" and {len(differ) - 4} more" if len(differ) > 4 else ""
         raise ModelError(
-            f"{path}: its teacher was trained with other settings: {shown}{more}; only the "
-            "generator phase's settings may change"
+            f"{path}: its teacher was trained with other settings: {describe_changes(differ)}; "
+            "only the generator phase's settings may change"
         )
     step, t_steps = int(state.get("step", -1)), src.optim.teacher_steps
     if step < t_steps:
@@ -545,7 +565,8 @@ def train(
 ) -> Path:
     """Train the teacher, then the generator; returns the path of `out_dir/model.pt`.
 
-    resume: continue from the latest checkpoint in out_dir (its config must equal `cfg`);
+    resume: continue from the latest checkpoint in out_dir (its config must equal `cfg` but for
+    `RESUME_FREE_KEYS`; config.json then states the new values);
     without it, an out_dir that already holds checkpoints is an error (nothing is overwritten).
     stop_after: end after this global step (checkpointing it), as if killed; for tests and
     staged runs. Returns the last checkpoint's path then.
@@ -576,10 +597,16 @@ def train(
         try:
             saved = TrainConfig.model_validate(state["config"]).model_dump(mode="json")
         except ValueError:
-            saved = None
-        if saved != cfg.model_dump(mode="json"):
             raise ModelError(
-                f"{latest}: saved with a different config; resume with the run's own config.json"
+                f"{latest}: saved with a config this version does not read; resume with the "
+                "version that wrote it"
+            ) from None
+        differ = config_changes(cfg.model_dump(mode="json"), saved, RESUME_FREE_KEYS)
+        if differ:
+            raise ModelError(
+                f"{latest}: saved with a different config: {describe_changes(differ)}; resume "
+                "with the run's own config.json (only the machine's settings may change: "
+                f"{', '.join(sorted(RESUME_FREE_KEYS))})"
             )
         models.load_state_dict(state["models"])
         opts.load_state_dict(state["optimisers"])

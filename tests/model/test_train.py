@@ -271,13 +271,26 @@ def test_stop_and_resume_in_process_equals_one_run(tmp_path):
     train(cfg, SynthSource([0], frames=2), tmp_path / "two", stop_after=4)
     two = train(cfg, SynthSource([0], frames=2), tmp_path / "two", resume=True)
     _assert_same_weights(one, two)
-    with pytest.raises(ModelError, match="different config"):
+    with pytest.raises(ModelError, match=r"different config: optim.generator_steps \(3 there"):
         train(
             micro_config(teacher_steps=3, generator_steps=4),
             SynthSource([0], frames=2),
             tmp_path / "two",
             resume=True,
         )
+
+
+def test_a_killed_run_resumes_on_another_machine_setting(tmp_path):
+    """The machine's settings (threads, loader, logging cadence) may change on resume; the steps
+    are the same, so the run ends with the weights of one uninterrupted run."""
+    cfg = micro_config(teacher_steps=3, generator_steps=3)
+    one = train(cfg, SynthSource([0], frames=2), tmp_path / "one")
+    train(cfg, SynthSource([0], frames=2), tmp_path / "two", stop_after=4)
+    moved = micro_config(teacher_steps=3, generator_steps=3, log_every=2, checkpoint_every=3)
+    two = train(moved, SynthSource([0], frames=2), tmp_path / "two", resume=True)
+    _assert_same_weights(one, two)
+    saved = json.loads((tmp_path / "two" / "config.json").read_text())
+    assert (saved["log_every"], saved["checkpoint_every"]) == (2, 3)
 
 
 def test_a_run_saved_before_a_setting_existed_resumes_at_its_default(tmp_path):
