@@ -101,25 +101,17 @@ def main() -> int:
     import cv2
     import torch
     from rich.progress import track
+    from scored_frames import open_scored
 
-    from dataset.store import DatasetReader
-    from model.data import SubsetSource, resize_sparse_depth
-    from model.inference import load_checkpoint, predict_network, to_network
+    from model.data import resize_sparse_depth
+    from model.inference import predict_network, to_network
     from model.ppg import teacher_scale
-    from rig.errors import LeadError
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    try:
-        model = load_checkpoint(args.checkpoint)
-        reader = DatasetReader(args.dataset, args.split)
-    except (LeadError, OSError) as err:
-        raise SystemExit(f"bench_depth_bias: {err}") from None
-    caps = {c for c in args.captures.split(",") if c}
-    keep = [i for i, r in enumerate(reader.records) if not caps or r.source.capture in caps]
-    source = SubsetSource(reader, keep[:: args.stride])
-    if len(source) == 0:
-        raise SystemExit(f"bench_depth_bias: no {args.split} frame of captures {sorted(caps)}")
+    model, source = open_scored(
+        "bench_depth_bias", args.checkpoint, args.dataset, args.split, args.captures, args.stride
+    )
     height, width = model.config.data.height, model.config.data.width
     biases, scales = {r: [] for r in ROWS}, []
     at_ret = {r: [] for r in AT_RETURNS}

@@ -118,23 +118,14 @@ def main() -> int:
 
     import torch
     from rich.progress import track
+    from scored_frames import open_scored
 
-    from dataset.store import DatasetReader
-    from model.data import SubsetSource
-    from model.inference import load_checkpoint, to_network
-    from rig.errors import LeadError
+    from model.inference import to_network
 
     torch.set_num_threads(args.threads)
-    try:
-        model = load_checkpoint(args.checkpoint)
-        reader = DatasetReader(args.dataset, args.split)
-    except (LeadError, OSError) as err:
-        raise SystemExit(f"bench_stages: {err}") from None
-    caps = {c for c in args.captures.split(",") if c}
-    keep = [i for i, r in enumerate(reader.records) if not caps or r.source.capture in caps]
-    source = SubsetSource(reader, keep[:: args.stride])
-    if len(source) == 0:
-        raise SystemExit(f"bench_stages: no {args.split} frame of captures {sorted(caps)}")
+    model, source = open_scored(
+        "bench_stages", args.checkpoint, args.dataset, args.split, args.captures, args.stride
+    )
     frames = []
     with torch.no_grad():
         for j in track(range(len(source)), description="frames", transient=True):
