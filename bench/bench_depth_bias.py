@@ -19,8 +19,13 @@ The median s over the frames is printed too. With --generator a second table com
 network cells that hold a return and by the return's depth, what each propagation makes of the
 return it is given (the paper's compositions, without `keep_measured`): s D_t, STN+PPG (the
 mean of the generator's samples) and STN+PPG+PDC, as the median ratio to the return and the
-fraction within 25 % of it (delta1 against the return). The generator's dropout masks are
-drawn from a fixed seed, so a rerun prints the same figures.
+fraction within 25 % of it (delta1 against the return). A third table scores the pixels
+outside the input footprint (`model.metrics.input_footprint`) by ground-truth depth band, as
+the median ratio to the ground truth and delta1 (pooled over the frames' pixels, not averaged
+per image as `lead-eval` does): MonoDepth2-P (s D_t), STN (Eq. 1 alone) and the two generator
+compositions, each upsampled and P-scaled as `lead-eval` scores them. It shows in which depth
+band a generator gains or loses against its teacher beyond the LiDAR's field of view. The
+generator's dropout masks are drawn from a fixed seed, so a rerun prints the same figures.
 
 These are the measurements behind the closing notes of the sessions that found the teacher
 compressing depth beyond 60 m (seed-1 and seed-2 runs of the `cpu` preset) and the generator's
@@ -41,6 +46,8 @@ sys.path.insert(0, str(ROOT))
 BANDS = ((0, 15), (15, 30), (30, 60), (60, 120), (120, 500))  # metres, (lo, hi]
 ROWS = ("returns (full res)", "returns (network)", "D_t", "s D_t")
 AT_RETURNS = ("s D_t", "STN+PPG", "STN+PPG+PDC")  # the second table's rows (--generator)
+# The third table's rows (--generator): lead-eval's row name -> predict_network's composition.
+OUTSIDE = {"MonoDepth2-P": "teacher", "STN": "stn", "STN+PPG": "mean", "STN+PPG+PDC": "pdc"}
 
 
 def cell_median_gt(gt: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -105,6 +112,7 @@ def main() -> int:
 
     from model.data import resize_sparse_depth
     from model.inference import predict_network, to_network
+    from model.metrics import input_footprint, scale_factor
     from model.ppg import teacher_scale
 
     torch.set_num_threads(args.threads)
@@ -116,6 +124,8 @@ def main() -> int:
     biases, scales = {r: [] for r in ROWS}, []
     at_ret = {r: [] for r in AT_RETURNS}
     fid = {r: np.zeros((len(BANDS), 2), np.int64) for r in AT_RETURNS}
+    outside = {r: [] for r in OUTSIDE}
+    out_fid = {r: np.zeros((len(BANDS), 2), np.int64) for r in OUTSIDE}
     with torch.no_grad():
         for j in track(range(len(source)), description="frames", transient=True):
             sample = source.sample(j)
@@ -137,7 +147,9 @@ def main() -> int:
             biases["D_t"].append(band_biases(d_t, gt))
             biases["s D_t"].append(band_biases(s * d_t, gt))
             if args.generator:
-                out = predict_network(model, rgb, part_t, ("mean", "pdc"), keep=False)
+                # "stn" draws no dropout mask, so the generator's samples are those of a run
+                # without it.
+                out = predict_network(model, rgb, part_t, ("mean", "pdc", "stn"), keep=False)
                 ret = part_t[0, 0].cpu().numpy()
                 nets = {
                     "s D_t": s * teacher[0, 0].float().cpu().numpy(),
@@ -147,6 +159,13 @@ def main() -> int:
                 for row, pred in nets.items():
                     at_ret[row].append(band_biases(pred, ret))
                     fid[row] += np.array(band_fidelity(pred, ret))
+                gt_out = np.where(input_footprint(part), 0, gt)
+                for row, comp in OUTSIDE.items():
+                    up = cv2.resize(out[comp][0][0, 0].float().cpu().numpy(), gt.shape[::-1],
+                                    interpolation=cv2.INTER_LINEAR)  # fmt: skip
+                    pred = up * scale_factor("P", up, gt, part)
+                    outside[row].append(band_biases(pred, gt_out))
+                    out_fid[row] += np.array(band_fidelity(pred, gt_out))
     if not scales:
         raise SystemExit("bench_depth_bias: no scored frame has ground truth")
     print(f"{args.checkpoint}: {len(scales)} frames; s median {np.median(scales):.3f}")
@@ -165,6 +184,15 @@ def main() -> int:
             print(f"{row:<20}" + "".join(f"{m:>8.3f} /{d:.2f}" for m, d in zip(med, d1)))
         n = fid["s D_t"][:, 1]
         print(f"{'cells':<20}" + "".join(f"{k:>15d}" for k in n))
+        print("outside the footprint (pixels, by the ground truth's depth): median ratio / delta1")
+        print(f"{'':<20}" + "".join(f"{f'{lo}-{hi} m':>15}" for lo, hi in BANDS))
+        for row in OUTSIDE:
+            with np.errstate(all="ignore"):
+                med = np.exp(np.nanmedian(np.array(outside[row]), axis=0))
+            d1 = out_fid[row][:, 0] / np.maximum(out_fid[row][:, 1], 1)
+            print(f"{row:<20}" + "".join(f"{m:>8.3f} /{d:.2f}" for m, d in zip(med, d1)))
+        n = out_fid["STN"][:, 1]
+        print(f"{'pixels':<20}" + "".join(f"{k:>15d}" for k in n))
     return 0
 
 

@@ -58,6 +58,15 @@ class ModelConfig(_Strict):
     # generator still starts as the teacher (paper §3.2). The gain is beyond the footprint, not
     # inside it (measured: see the `cpu` preset). Not in the paper.
     generator_full_res_skip: bool = False
+    # The same skip in the teacher (in no preset; not in the paper): its finest skip is
+    # otherwise at 1/2, so it cannot place a return it is given at its own pixel. On the
+    # simulated benchmark (`cpu` preset, full runs of seeds 1 and 2) the scaled teacher at the
+    # network cells holding a return came nearer the returns (within 25 %: 0.84 / 0.90 -> 0.89 /
+    # 0.92 at 0-15 m, 0.46 / 0.44 -> 0.54 / 0.50 at 120-500 m), and MonoDepth2-P's RMSE outside
+    # the input fell (18.86 / 17.92 -> 18.20 / 16.65 m), but the generator did not follow: the
+    # paper's full model failed the same checks (README). The generator starts as the teacher,
+    # so it needs generator_full_res_skip.
+    teacher_full_res_skip: bool = False
     disc_width: int = Field(32, ge=1)
 
     @model_validator(mode="after")
@@ -72,6 +81,11 @@ class ModelConfig(_Strict):
             or any(s not in (0, 1, 2, 3) for s in self.scales)
         ):
             raise ValueError(f"scales must include 0 and lie in 0..3, got {self.scales}")
+        if self.teacher_full_res_skip and not self.generator_full_res_skip:
+            raise ValueError(
+                "teacher_full_res_skip needs generator_full_res_skip: the generator starts as"
+                " the teacher (paper §3.2), skip weights included"
+            )
         return self
 
 

@@ -127,7 +127,7 @@ class LeadModels(nn.Module):
             "max_depth": m.max_depth,
             "init_depth": m.init_depth,
         }
-        self.teacher = DepthNet(**common, dropout=0.0)
+        self.teacher = DepthNet(**common, dropout=0.0, full_res_skip=m.teacher_full_res_skip)
         self.generator = DepthNet(
             **common, dropout=m.dropout, full_res_skip=m.generator_full_res_skip
         )
@@ -679,7 +679,8 @@ def start_generator(models: LeadModels) -> None:
     weight of teacher network". With `model.generator_full_res_skip` the decoder's last
     convolution has more input channels than the teacher's: the teacher's weights fill the
     channels they share and the full-resolution features' weights start at zero, so the
-    generator's first output is still the teacher's."""
+    generator's first output is still the teacher's. A teacher with the skip
+    (`model.teacher_full_res_skip`) hands over its skip weights too."""
     state = dict(models.teacher.state_dict())
     own = models.generator.state_dict()
     for key, w in state.items():

@@ -238,6 +238,29 @@ def test_generator_with_the_full_res_skip_starts_as_the_teacher_and_trains_the_s
     assert w.grad[:, n:].abs().sum() > 0  # the zero weights are trained from the first step
 
 
+def test_a_teacher_with_the_full_res_skip_hands_it_to_the_generator():
+    torch.manual_seed(0)
+    cfg = micro_config(
+        model={"dropout": 0.0, "generator_full_res_skip": True, "teacher_full_res_skip": True}
+    )
+    models, batch = LeadModels(cfg), _batch(cfg)
+    rgb, part = batch.frames[:, 1], batch.partial
+    w = models.teacher.decoder.up1[-1].conv.weight
+    n = models.generator.decoder.up1[-1].conv.weight.shape[1]
+    assert w.shape[1] == n  # the teacher's last stage takes the full-res features too
+    loss, _ = teacher_losses(models, batch, cfg)
+    loss.backward()
+    assert w.grad[:, n - 2 * cfg.model.stem_channels :].abs().sum() > 0
+    with torch.no_grad():
+        w[:, n - 2 * cfg.model.stem_channels :] += 0.1  # skip weights the generator must inherit
+        models.eval()
+        start_generator(models)
+        teacher = models.teacher(rgb, part)[0]
+        assert torch.allclose(models.generator(rgb, part)[0], teacher, rtol=1e-6, atol=0)
+    with pytest.raises(ModelError, match="needs generator_full_res_skip"):
+        micro_config(model={"teacher_full_res_skip": True, "generator_full_res_skip": False})
+
+
 def test_train_writes_checkpoints_that_load_with_weights_only(tmp_path):
     cfg = micro_config(teacher_steps=2, generator_steps=2)
     seen = []
