@@ -92,6 +92,20 @@ def band_fidelity(pred: np.ndarray, ret: np.ndarray) -> list[tuple[int, int]]:
     ]
 
 
+def print_fidelity(title: str, logs: dict, counts: dict, unit: str) -> None:
+    """One table of rows x BANDS: exp of the median over frames of each frame's median log
+    ratio (`band_biases`), and delta1 pooled over the pixels (`band_fidelity` counts)."""
+    print(f"{title}: median ratio / delta1")
+    print(f"{'':<20}" + "".join(f"{f'{lo}-{hi} m':>15}" for lo, hi in BANDS))
+    for row in logs:
+        with np.errstate(all="ignore"):
+            med = np.exp(np.nanmedian(np.array(logs[row]), axis=0))
+        d1 = counts[row][:, 0] / np.maximum(counts[row][:, 1], 1)
+        print(f"{row:<20}" + "".join(f"{m:>8.3f} /{d:.2f}" for m, d in zip(med, d1)))
+    n = next(iter(counts.values()))[:, 1]  # every row is scored on the same pixels
+    print(f"{unit:<20}" + "".join(f"{k:>15d}" for k in n))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path, help="a lead-train model.pt or step_*.pt")
@@ -175,24 +189,15 @@ def main() -> int:
             med = np.exp(np.nanmedian(np.array(biases[row]), axis=0))
         print(f"{row:<20}" + "".join(f"{m:>11.3f}" for m in med))
     if args.generator:
-        print("at the returns (network cells, by the return's depth): median ratio / delta1")
-        print(f"{'':<20}" + "".join(f"{f'{lo}-{hi} m':>15}" for lo, hi in BANDS))
-        for row in AT_RETURNS:
-            with np.errstate(all="ignore"):
-                med = np.exp(np.nanmedian(np.array(at_ret[row]), axis=0))
-            d1 = fid[row][:, 0] / np.maximum(fid[row][:, 1], 1)
-            print(f"{row:<20}" + "".join(f"{m:>8.3f} /{d:.2f}" for m, d in zip(med, d1)))
-        n = fid["s D_t"][:, 1]
-        print(f"{'cells':<20}" + "".join(f"{k:>15d}" for k in n))
-        print("outside the footprint (pixels, by the ground truth's depth): median ratio / delta1")
-        print(f"{'':<20}" + "".join(f"{f'{lo}-{hi} m':>15}" for lo, hi in BANDS))
-        for row in OUTSIDE:
-            with np.errstate(all="ignore"):
-                med = np.exp(np.nanmedian(np.array(outside[row]), axis=0))
-            d1 = out_fid[row][:, 0] / np.maximum(out_fid[row][:, 1], 1)
-            print(f"{row:<20}" + "".join(f"{m:>8.3f} /{d:.2f}" for m, d in zip(med, d1)))
-        n = out_fid["STN"][:, 1]
-        print(f"{'pixels':<20}" + "".join(f"{k:>15d}" for k in n))
+        print_fidelity(
+            "at the returns (network cells, by the return's depth)", at_ret, fid, "cells"
+        )
+        print_fidelity(
+            "outside the footprint (pixels, by the ground truth's depth)",
+            outside,
+            out_fid,
+            "pixels",
+        )
     return 0
 
 
