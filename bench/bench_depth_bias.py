@@ -114,7 +114,11 @@ def main() -> int:
     ap.add_argument("--captures", default="s11,s12,s13", help="source captures to score")
     ap.add_argument("--stride", type=int, default=6, help="every k-th frame (near-duplicates)")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--generator", action="store_true", help="also the propagations at the returns")
+    ap.add_argument(
+        "--generator",
+        action="store_true",
+        help="also the propagations at the returns and outside the input footprint",
+    )
     args = ap.parse_args()
     if args.stride < 1:
         raise SystemExit(f"bench_depth_bias: --stride must be >= 1, got {args.stride}")

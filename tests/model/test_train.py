@@ -248,11 +248,12 @@ def test_a_teacher_with_the_full_res_skip_hands_it_to_the_generator():
     w = models.teacher.decoder.up1[-1].conv.weight
     n = models.generator.decoder.up1[-1].conv.weight.shape[1]
     assert w.shape[1] == n  # the teacher's last stage takes the full-res features too
+    skip = slice(n - 2 * cfg.model.stem_channels, n)  # the full-res features' input channels
     loss, _ = teacher_losses(models, batch, cfg)
     loss.backward()
-    assert w.grad[:, n - 2 * cfg.model.stem_channels :].abs().sum() > 0
+    assert w.grad[:, skip].abs().sum() > 0
     with torch.no_grad():
-        w[:, n - 2 * cfg.model.stem_channels :] += 0.1  # skip weights the generator must inherit
+        w[:, skip] += 0.1  # skip weights the generator must inherit
         models.eval()
         start_generator(models)
         teacher = models.teacher(rgb, part)[0]
