@@ -127,6 +127,11 @@ class LossConfig(_Strict):
     # to. Samples without a known distance add nothing. 0: off.
     w_travel: float = Field(0.0, ge=0)
     w_peg: float = 1.0  # generator: photometric with the scaled pose (not stated)
+    # Generator: L_peg warps with the pose network's translation scaled by s (Eq. t-hat = t s),
+    # which keeps a pose of the teacher's own scale consistent with the metric depth s D_t.
+    # False warps with t itself, for a pose network already held to metres (`w_travel`), where
+    # t s would be s times too short. Not in the paper, which has no metric pose.
+    peg_scale_pose: bool = True
     w_pseudo: float = 1.0  # generator: pseudo depth (not stated)
     # Generator: the teacher's partial-depth loss L_part on every stage's depth over the measured
     # pixels in its crop (not in the paper, which gives the generator no depth measurement to

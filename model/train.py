@@ -92,6 +92,7 @@ GENERATOR_PHASE_KEYS = frozenset(
         "model.disc_width",
         "loss.gen_part_input_keep",
         "loss.w_peg",
+        "loss.peg_scale_pose",
         "loss.w_pseudo",
         "loss.w_gen_part",
         "loss.pseudo_ssim_weight",
@@ -278,8 +279,8 @@ def generator_losses(
 
     Stage i (1..n): D_i^m by Eq. (1) from the previous stage's depth and the teacher's crop, one
     dropout sample D_i = G(RGB crop, D_i^m); L_peg warps the full t-1/t+1 frames with D_i and the
-    pose translation scaled by s (Eq. t-hat = t s); L_pseudo compares D_i with s D_blur;
-    L_GAN's generator side scores D_i on the previous stage's box ("the cropped depth in this
+    pose translation scaled by s (Eq. t-hat = t s; unscaled with `loss.peg_scale_pose` off);
+    L_pseudo compares D_i with s D_blur; L_GAN's generator side scores D_i on the previous stage's box ("the cropped depth in this
     stage which aligns with RGB images of the previous stage is regarded as the false samples"),
     restricted to where the previous depth is defined, so stage 1's fake has the same support as
     its real sample, the (possibly sparse) partial depth. The previous stage's depth is detached:
@@ -301,7 +302,10 @@ def generator_losses(
         teacher_depth = models.teacher(rgb_aug, partial)[0].float()
         s = teacher_scale(teacher_depth, partial)
         pseudo = s.view(-1, 1, 1, 1) * teacher_depth
-        T = pose_matrices(relative_poses(models.pose, aug[:, 0], aug[:, 1], aug[:, 2]), s)
+        T = pose_matrices(
+            relative_poses(models.pose, aug[:, 0], aug[:, 1], aug[:, 2]),
+            s if lc.peg_scale_pose else 1.0,
+        )
         partial_in, teacher_in = partial, teacher_depth
         if lc.gen_part_input_keep is not None:
             partial_in = crop_partial_input(partial, lc.gen_part_input_keep)

@@ -219,6 +219,39 @@ def test_generator_partial_loss_scores_the_measurements_hidden_from_its_input():
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in models.generator.parameters())
 
 
+def test_generator_photometric_pose_is_scaled_by_s_unless_told_not_to(monkeypatch):
+    import model.train as train_module
+
+    seen = []
+    real = train_module.pose_matrices
+
+    def spy(poses, translation_scale=1.0):
+        seen.append(translation_scale)
+        return real(poses, translation_scale)
+
+    monkeypatch.setattr(train_module, "pose_matrices", spy)
+    cfgs = {
+        v: micro_config(model={"dropout": 0.0}, loss={"peg_scale_pose": v}) for v in (True, False)
+    }
+    models, batch = LeadModels(cfgs[True]), _batch(cfgs[True])
+    models.eval()
+    # A teacher of another scale than the returns, so that s is not 1.
+    batch.partial.mul_(3.0)
+    out = {}
+    with torch.no_grad():
+        for v, cfg in cfgs.items():
+            torch.manual_seed(2)
+            out[v] = generator_losses(models, batch, cfg)[1]
+    scaled, plain = seen
+    assert isinstance(scaled, torch.Tensor) and scaled.shape == (batch.partial.shape[0],)
+    assert torch.all((scaled - 1).abs() > 0.1)
+    assert scaled.mean().item() == pytest.approx(out[True]["scale"], rel=1e-5)
+    assert plain == 1.0
+    # Only the warp changes: the pseudo target is s D_t either way.
+    assert out[False]["pseudo"] == pytest.approx(out[True]["pseudo"], rel=1e-6)
+    assert out[False]["photo"] != pytest.approx(out[True]["photo"], rel=1e-6)
+
+
 def test_generator_with_the_full_res_skip_starts_as_the_teacher_and_trains_the_skip():
     torch.manual_seed(0)
     cfg = micro_config(model={"dropout": 0.0, "generator_full_res_skip": True})
