@@ -130,7 +130,9 @@ class LossConfig(_Strict):
     # Generator: L_peg warps with the pose network's translation scaled by s (Eq. t-hat = t s),
     # which keeps a pose of the teacher's own scale consistent with the metric depth s D_t.
     # False warps with t itself, for a pose network already held to metres (`w_travel`), where
-    # t s would be s times too short. Not in the paper, which has no metric pose.
+    # t s would be s times too short. Not in the paper, which has no metric pose. On the
+    # simulated benchmark (cpu preset, seeds 1 and 2, the generator phase alone) it changed
+    # nothing beyond run-to-run noise (README), so no preset turns it off.
     peg_scale_pose: bool = True
     w_pseudo: float = 1.0  # generator: pseudo depth (not stated)
     # Generator: the teacher's partial-depth loss L_part on every stage's depth over the measured
