@@ -280,10 +280,11 @@ def generator_losses(
     Stage i (1..n): D_i^m by Eq. (1) from the previous stage's depth and the teacher's crop, one
     dropout sample D_i = G(RGB crop, D_i^m); L_peg warps the full t-1/t+1 frames with D_i and the
     pose translation scaled by s (Eq. t-hat = t s; unscaled with `loss.peg_scale_pose` off);
-    L_pseudo compares D_i with s D_blur; L_GAN's generator side scores D_i on the previous stage's box ("the cropped depth in this
-    stage which aligns with RGB images of the previous stage is regarded as the false samples"),
-    restricted to where the previous depth is defined, so stage 1's fake has the same support as
-    its real sample, the (possibly sparse) partial depth. The previous stage's depth is detached:
+    L_pseudo compares D_i with s D_blur; L_GAN's generator side scores D_i on the previous
+    stage's box ("the cropped depth in this stage which aligns with RGB images of the previous
+    stage is regarded as the false samples"), restricted to where the previous depth is
+    defined, so stage 1's fake has the same support as its real sample, the (possibly sparse)
+    partial depth. The previous stage's depth is detached:
     each stage learns from its input, as at test time. With `loss.gen_part_input_keep` the
     propagation starts from a random crop of the partial depth (`crop_partial_input`) and mixes
     in the teacher's depth for that crop, while L_pseudo's target and s stay those of the whole

@@ -18,6 +18,7 @@ import torch
 from model.data import FrameDataset, StepBatches, make_loader
 from model.errors import ModelError
 from model.losses import travel_loss
+from model.pose import pose_matrices
 from model.ppg import crop, stage_boxes
 from model.train import (
     LeadModels,
@@ -220,16 +221,13 @@ def test_generator_partial_loss_scores_the_measurements_hidden_from_its_input():
 
 
 def test_generator_photometric_pose_is_scaled_by_s_unless_told_not_to(monkeypatch):
-    import model.train as train_module
-
     seen = []
-    real = train_module.pose_matrices
 
     def spy(poses, translation_scale=1.0):
         seen.append(translation_scale)
-        return real(poses, translation_scale)
+        return pose_matrices(poses, translation_scale)
 
-    monkeypatch.setattr(train_module, "pose_matrices", spy)
+    monkeypatch.setattr("model.train.pose_matrices", spy)
     cfgs = {
         v: micro_config(model={"dropout": 0.0}, loss={"peg_scale_pose": v}) for v in (True, False)
     }
