@@ -3,7 +3,7 @@ and the teacher scaled by the partial depth (s D_t, MonoDepth2-P) against the gr
 the network-size partial depth it is given against the ground truth of the same cells.
 
     .venv/bin/python bench/bench_depth_bias.py RUN/model.pt DS [--captures s11,s12,s13]
-        [--stride 6] [--generator]
+        [--stride 6] [--generator [--scale P|none]]
 
 For every scored frame (of the listed captures, every --stride-th) and band, the median of
 log(x / GT) over the band's valid ground-truth pixels is taken; the table prints exp of the
@@ -23,8 +23,10 @@ fraction within 25 % of it (delta1 against the return). A third table scores the
 outside the input footprint (`model.metrics.input_footprint`) by ground-truth depth band, as
 the median ratio to the ground truth and delta1 (pooled over the frames' pixels, not averaged
 per image as `lead-eval` does): MonoDepth2-P (s D_t), STN (Eq. 1 alone) and the two generator
-compositions, each upsampled and P-scaled as `lead-eval` scores them. It shows in which depth
-band a generator gains or loses against its teacher beyond the LiDAR's field of view. The
+compositions, each upsampled and P-scaled as `lead-eval` scores them (`--scale none`: as
+predicted, unscaled), and after it the median over frames of each row's P factor. It shows in
+which depth band a generator gains or loses against its teacher beyond the LiDAR's field of
+view, and how much of that the P factor, set by the pixels the LiDAR covers, brings. The
 generator's dropout masks are drawn from a fixed seed, so a rerun prints the same figures.
 
 These are the measurements behind the closing notes of the sessions that found the teacher
@@ -119,6 +121,12 @@ def main() -> int:
         action="store_true",
         help="also the propagations at the returns and outside the input footprint",
     )
+    ap.add_argument(
+        "--scale",
+        choices=("P", "none"),
+        default="P",
+        help="the outside table's scaling: lead-eval's P (default) or none",
+    )
     args = ap.parse_args()
     if args.stride < 1:
         raise SystemExit(f"bench_depth_bias: --stride must be >= 1, got {args.stride}")
@@ -144,6 +152,7 @@ def main() -> int:
     fid = {r: np.zeros((len(BANDS), 2), np.int64) for r in AT_RETURNS}
     outside = {r: [] for r in OUTSIDE}
     out_fid = {r: np.zeros((len(BANDS), 2), np.int64) for r in OUTSIDE}
+    p_factors = {r: [] for r in OUTSIDE}
     with torch.no_grad():
         for j in track(range(len(source)), description="frames", transient=True):
             sample = source.sample(j)
@@ -181,7 +190,9 @@ def main() -> int:
                 for row, comp in OUTSIDE.items():
                     up = cv2.resize(out[comp][0][0, 0].float().cpu().numpy(), gt.shape[::-1],
                                     interpolation=cv2.INTER_LINEAR)  # fmt: skip
-                    pred = up * scale_factor("P", up, gt, part)
+                    p = scale_factor("P", up, gt, part)
+                    p_factors[row].append(p)
+                    pred = up * p if args.scale == "P" else up
                     outside[row].append(band_biases(pred, gt_out))
                     out_fid[row] += np.array(band_fidelity(pred, gt_out))
     if not scales:
@@ -196,11 +207,16 @@ def main() -> int:
         print_fidelity(
             "at the returns (network cells, by the return's depth)", at_ret, fid, "cells"
         )
+        scaled = "P-scaled" if args.scale == "P" else "unscaled"
         print_fidelity(
-            "outside the footprint (pixels, by the ground truth's depth)",
+            f"outside the footprint ({scaled} pixels, by the ground truth's depth)",
             outside,
             out_fid,
             "pixels",
+        )
+        print(
+            "P factor (median over frames): "
+            + ", ".join(f"{r} {np.median(v):.3f}" for r, v in p_factors.items())
         )
     return 0
 

@@ -62,6 +62,7 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
         stage_boxes,
         teacher_scale,
     )
+    from model.stagenorm import set_stage
 
     mc = model.config.model
     teacher = model.teacher(rgb, part)[0]
@@ -83,6 +84,7 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
         overlap, _ = median_ratio_mix(prev_pad, blur, "overlap")
         scaled, mixed = median_ratio_mix(prev_pad, blur, mc.mix_support, part_i)
         n = mc.n_samples
+        set_stage(model.generator, i - 1)
         out = model.generator(rgb_i.repeat(n, 1, 1, 1), mixed.repeat(n, 1, 1, 1))[0]
         d = pdc_select(out.view(n, 1, *out.shape[1:]), prev_pad, part_i, mc.pdc_lambda)
         meas = part_i > 0

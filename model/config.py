@@ -67,6 +67,11 @@ class ModelConfig(_Strict):
     # paper's full model failed the same checks (README). The generator starts as the teacher,
     # so it needs generator_full_res_skip.
     teacher_full_res_skip: bool = False
+    # The generator's BatchNorm keeps running statistics per PPG stage (model.stagenorm), as
+    # each stage's forward in training is normalised with its own batch's: with one shared set,
+    # at test time every stage is normalised with an average over the five stages' crops. Not in
+    # the paper, which does not say how its shared generator normalises.
+    stage_norm: bool = False
     disc_width: int = Field(32, ge=1)
 
     @model_validator(mode="after")
@@ -276,6 +281,16 @@ PRESETS: dict[str, dict[str, Any]] = {
             # failed without it; inside the footprint it stayed at 0.82 (STN: 0.97), so the gain
             # is in the extension. Off in "paper" (not in the paper).
             "generator_full_res_skip": True,
+            # ModelConfig.stage_norm: with the generator's BatchNorm statistics shared by its
+            # five stages, its output at the returns drifted from 1.02 to 0.94 of them over the
+            # stages, and the paper's composition's P scaling carried that to every pixel. On
+            # the simulated benchmark (generator phase alone on the teachers of seeds 1 and 2,
+            # held-out streets, ground truth to 500 m; training is unchanged by it) the paper's
+            # full model's delta1 outside the input rose from 0.595 / 0.527 to 0.635 / 0.582
+            # (MonoDepth2-P 0.608 / 0.571), its RMSE fell from 15.59 / 15.44 m to 15.51 /
+            # 14.93 m, and STN+PPG's delta1 over all valid ground truth from 0.606 / 0.555 to
+            # 0.642 / 0.610 (STN 0.640 / 0.618; README). Off in "paper" (not in the paper).
+            "stage_norm": True,
         },
         "data": {"height": 96, "width": 160, "batch_size": 6},
         "loss": {  # see "tiny"

@@ -17,6 +17,7 @@ from torch import nn
 
 from model.config import MixSupport
 from model.pdc import pdc_select, uncertainty
+from model.stagenorm import set_stage
 from model.stn import DepthNet, encode_depth, normalise_rgb
 
 # The smallest crop the U-Net takes: at 1/32 it must still be 2 px for the decoder's
@@ -298,6 +299,7 @@ def propagate(
             rgb_i = crop(rgb, boxes[i])
             b = rgb_i.shape[0]
             # One batched call draws n_samples independent dropout masks per image.
+            set_stage(generator, i - 1)  # model.stagenorm; a no-op without it
             out = generator(rgb_i.repeat(n_samples, 1, 1, 1), mixed.repeat(n_samples, 1, 1, 1))[0]
             samples = out.view(n_samples, b, *out.shape[1:])
             unc = uncertainty(samples)

@@ -67,6 +67,7 @@ from model.ppg import (
     stage_boxes,
     teacher_scale,
 )
+from model.stagenorm import copy_running_to_stages, restart_stage_averages, set_stage, stage_norm
 from model.stn import DepthNet
 
 CHECKPOINT_FORMAT = 1
@@ -89,6 +90,7 @@ GENERATOR_PHASE_KEYS = frozenset(
         "model.mix_support",
         "model.keep_measured",
         "model.generator_full_res_skip",
+        "model.stage_norm",
         "model.disc_width",
         "loss.gen_part_input_keep",
         "loss.w_peg",
@@ -132,6 +134,8 @@ class LeadModels(nn.Module):
         self.generator = DepthNet(
             **common, dropout=m.dropout, full_res_skip=m.generator_full_res_skip
         )
+        if m.stage_norm:
+            stage_norm(self.generator, m.n_stages)
         self.pose = PoseNet(
             m.pose_layers, width=m.pose_width, translation_scale=m.pose_translation_scale
         )
@@ -321,6 +325,7 @@ def generator_losses(
         _, mixed = median_ratio_mix(
             prev_pad, crop(teacher_in, b), mc.mix_support, crop(partial_in, b)
         )
+        set_stage(models.generator, i - 1)  # model.stagenorm; a no-op without it
         d_i = models.generator(crop(rgb_aug, b), mixed)[0]
         off = offsets(b, device=rgb.device)
         with torch.autocast(d_i.device.type, enabled=False):
@@ -693,7 +698,50 @@ def start_generator(models: LeadModels) -> None:
             grown = torch.zeros_like(own[key])
             grown[:, : w.shape[1]] = w
             state[key] = grown
+    # With `model.stage_norm` each stage's BatchNorm statistics start as the teacher's.
+    state.update({k: v for k, v in own.items() if k not in state})
     models.generator.load_state_dict(state)
+    copy_running_to_stages(models.generator)
+
+
+@torch.no_grad()
+def calibrate_stage_norm(
+    models: LeadModels,
+    source: SampleSource,
+    cfg: TrainConfig,
+    n_batches: int,
+    callback: Callable[[int, int], None] | None = None,
+) -> None:
+    """Gather the generator's per-stage BatchNorm statistics (`model.stagenorm`, needs
+    `model.stage_norm`) afresh: each stage's running mean and variance become the average over
+    `n_batches` training batches of `source` of the batch statistics its forwards see in
+    `generator_losses`, the generator phase's own forwards (augmentation, input crop), with no
+    gradient. For a generator trained before the option existed, or to replace the moving
+    averages of training by an average over many batches at the final weights. The batches are
+    those of training's first steps with cfg.seed; callback(done, total) after each."""
+    if not cfg.model.stage_norm:
+        raise ModelError("calibrate_stage_norm needs a model built with model.stage_norm")
+    if n_batches < 1:
+        raise ModelError(f"calibration needs at least 1 batch, got {n_batches}")
+    device = next(models.generator.parameters()).device
+    dataset = FrameDataset(
+        with_neighbours(source), cfg.data.height, cfg.data.width, cfg.data.augment
+    )
+    batches = StepBatches(len(dataset), cfg.data.batch_size, cfg.seed, 0, n_batches, 0, 1)
+    momenta = {m: m.momentum for m in models.generator.modules() if isinstance(m, nn.BatchNorm2d)}
+    models.teacher.eval()
+    models.pose.eval()
+    models.generator.train()
+    restart_stage_averages(models.generator)
+    try:
+        for k, batch in enumerate(make_loader(dataset, batches, cfg.data.num_workers)):
+            generator_losses(models, batch.to(device), cfg, automask=False)
+            if callback is not None:
+                callback(k + 1, n_batches)
+    finally:
+        for m, momentum in momenta.items():
+            m.momentum = momentum
+        models.generator.eval()
 
 
 def _step(models, opts, batch, cfg, dist, phase, step, T_steps, G_steps) -> dict[str, float]:
