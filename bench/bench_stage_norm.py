@@ -48,9 +48,14 @@ def main() -> int:
     from model.data import SubsetSource
     from model.stagenorm import StageBatchNorm2d, copy_running_to_stages
     from model.train import LeadModels, calibrate_stage_norm, load_state, model_state, save_atomic
+    from rig.errors import LeadError
 
     torch.set_num_threads(args.threads)
-    state = load_state(args.checkpoint)
+    try:
+        state = load_state(args.checkpoint)
+        reader = DatasetReader(args.dataset, state["config"]["data"]["split"])
+    except (LeadError, OSError, KeyError) as err:
+        raise SystemExit(f"bench_stage_norm: {err}") from None
     if state.get("kind") != "model":
         raise SystemExit(f"bench_stage_norm: {args.checkpoint} is not a model.pt")
     data = dict(state["config"])
@@ -67,7 +72,6 @@ def main() -> int:
         copy_running_to_stages(models.generator)
 
     caps = {f"s{s.strip()}" for s in args.train_seeds.split(",") if s.strip()}
-    reader = DatasetReader(args.dataset, cfg.data.split)
     keep = [i for i, r in enumerate(reader.records) if r.source.capture in caps]
     if not keep:
         raise SystemExit(f"bench_stage_norm: no {cfg.data.split} frame of captures {sorted(caps)}")

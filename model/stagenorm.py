@@ -100,12 +100,9 @@ def set_stage(module: nn.Module, stage: int | None) -> None:
 
 def restart_stage_averages(module: nn.Module) -> None:
     """Zero every stage's batch count and set momentum None, so the next training-mode forwards
-    of each stage replace its running statistics by their cumulative average (`calibrate`)."""
+    of each stage replace its running statistics by their cumulative average
+    (`model.train.calibrate_stage_norm`)."""
     for m in module.modules():
         if isinstance(m, StageBatchNorm2d):
             m.stage_batches.zero_()
             m.momentum = None
-
-
-def has_stage_norm(module: nn.Module) -> bool:
-    return any(isinstance(m, StageBatchNorm2d) for m in module.modules())
