@@ -2,10 +2,12 @@
 generator's output against the teacher scaled by the partial depth.
 
     .venv/bin/python bench/bench_stages.py RUN/model.pt DS [--captures s11,s12,s13] [--stride 6]
+        [--composition pdc|mean] [--keep config|on|off]
 
 For every scored test frame (of the listed captures, every --stride-th) the propagation of
-`model.ppg.propagate` with the model's own settings (PDC composition, `keep_measured` as
-configured) is rerun stage by stage, and per stage i the per-frame medians are taken of:
+`model.ppg.propagate` with the model's own settings (the PDC composition, or the samples' mean
+with --composition mean; `keep_measured` as configured, or forced by --keep on|off) is rerun
+stage by stage, and per stage i the per-frame medians are taken of:
 
 - overlap/s: Eq. (1)'s "overlap" ratio median(D_{i-1} > 0) / median(D_i^b over D_{i-1} > 0)
   divided by s, the teacher scale from the partial depth (`model.ppg.teacher_scale`): 1 when
@@ -45,10 +47,12 @@ COLUMNS = (
 )
 
 
-def stage_rows(model, rgb, part) -> list[dict[str, float]]:
+def stage_rows(model, rgb, part, composition: str, keep: bool) -> list[dict[str, float]]:
     """One frame (network-size tensors, batch 1) -> per stage the per-frame medians.
 
-    The loop is `model.ppg.propagate`'s for the PDC composition, written out because the
+    composition: "pdc" (Eq. 4) or "mean" (the samples' mean, the STN+PPG row); keep: whether
+    each stage passes on the measured depth (`model.ppg.keep_measured`).
+    The loop is `model.ppg.propagate`'s, written out because the
     columns need what it does not return: each stage's mix and its output before
     `keep_measured` replaces the returns (with which out/meas would be 1 by construction)."""
     import torch
@@ -86,7 +90,11 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
         n = mc.n_samples
         set_stage(model.generator, i - 1)
         out = model.generator(rgb_i.repeat(n, 1, 1, 1), mixed.repeat(n, 1, 1, 1))[0]
-        d = pdc_select(out.view(n, 1, *out.shape[1:]), prev_pad, part_i, mc.pdc_lambda)
+        samples = out.view(n, 1, *out.shape[1:])
+        if composition == "mean":
+            d = samples.mean(dim=0)
+        else:
+            d = pdc_select(samples, prev_pad, part_i, mc.pdc_lambda)
         meas = part_i > 0
         rel = (d / (s * blur))[0, 0]
         err = (d[meas] / part_i[meas]).log().abs()
@@ -101,7 +109,7 @@ def stage_rows(model, rgb, part) -> list[dict[str, float]]:
                 "within 25 %": float((err < math.log(1.25)).float().mean()),  # NaN: no return
             }
         )
-        prev = keep_measured(d, part_i) if mc.keep_measured else d
+        prev = keep_measured(d, part_i) if keep else d
     return rows
 
 
@@ -114,6 +122,15 @@ def main() -> int:
     ap.add_argument("--stride", type=int, default=6, help="every k-th frame (near-duplicates)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--composition", choices=("pdc", "mean"), default="pdc", help="Eq. 4, or the mean"
+    )
+    ap.add_argument(
+        "--keep",
+        choices=("config", "on", "off"),
+        default="config",
+        help="pass the measured depth on at every stage: as the model's keep_measured, or forced",
+    )
     args = ap.parse_args()
     if args.stride < 1:
         raise SystemExit(f"bench_stages: --stride must be >= 1, got {args.stride}")
@@ -128,17 +145,19 @@ def main() -> int:
     model, source = open_scored(
         "bench_stages", args.checkpoint, args.dataset, args.split, args.captures, args.stride
     )
+    mc = model.config.model
+    keep = mc.keep_measured if args.keep == "config" else args.keep == "on"
     frames = []
     with torch.no_grad():
         for j in track(range(len(source)), description="frames", transient=True):
             sample = source.sample(j)
             rgb, part = to_network(model, sample.image, sample.partial_depth)
             torch.manual_seed(args.seed * 1_000_003 + j)
-            frames.append(stage_rows(model, rgb, part))
-    mc = model.config.model
+            frames.append(stage_rows(model, rgb, part, args.composition, keep))
+    comp = "PDC" if args.composition == "pdc" else "mean"
     print(
         f"{args.checkpoint}: {len(frames)} frames, mix_support {mc.mix_support}, "
-        f"keep_measured {mc.keep_measured}, PDC of {mc.n_samples} samples"
+        f"keep {keep} (keep_measured {mc.keep_measured}), {comp} of {mc.n_samples} samples"
     )
     print("stage " + "".join(f"{c:>14}" for c in COLUMNS))
     for i in range(mc.n_stages):

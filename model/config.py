@@ -289,7 +289,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             # full model's delta1 outside the input rose from 0.595 / 0.527 to 0.635 / 0.582
             # (MonoDepth2-P 0.608 / 0.571), its RMSE fell from 15.59 / 15.44 m to 15.51 /
             # 14.93 m, and STN+PPG's delta1 over all valid ground truth from 0.606 / 0.555 to
-            # 0.642 / 0.610 (STN 0.640 / 0.618; README). Off in "paper" (not in the paper).
+            # 0.642 / 0.610 (STN 0.640 / 0.618); full runs of seeds 0 and 3 with it pass every
+            # criterion of bench/bench_lead.py (README). Off in "paper" (not in the paper).
             "stage_norm": True,
         },
         "data": {"height": 96, "width": 160, "batch_size": 6},
