@@ -89,7 +89,8 @@ def stage_rows(model, rgb, part, composition: str, keep: bool) -> list[dict[str,
         scaled, mixed = median_ratio_mix(prev_pad, blur, mc.mix_support, part_i)
         n = mc.n_samples
         set_stage(model.generator, i - 1)
-        out = model.generator(rgb_i.repeat(n, 1, 1, 1), mixed.repeat(n, 1, 1, 1))[0]
+        returns = part_i.repeat(n, 1, 1, 1) if mc.generator_return_mask else None
+        out = model.generator(rgb_i.repeat(n, 1, 1, 1), mixed.repeat(n, 1, 1, 1), returns)[0]
         samples = out.view(n, 1, *out.shape[1:])
         if composition == "mean":
             d = samples.mean(dim=0)

@@ -145,6 +145,7 @@ def predict_network(
             composition=c,
             mix_support=m.mix_support,
             keep=m.keep_measured if keep is None else keep,
+            return_mask=m.generator_return_mask,
         )
         out[c] = (p.depth, p.uncertainty)
     return out

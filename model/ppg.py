@@ -273,6 +273,7 @@ def propagate(
     composition: str = "pdc",
     mix_support: str = "overlap",
     keep: bool = False,
+    return_mask: bool = False,
 ) -> Propagation:
     """Propagate the partial depth over the image (paper §3.3-3.4).
 
@@ -280,7 +281,8 @@ def propagate(
     teacher's (B, 1, H, W) full-resolution depth (D_blur). Stage i crops D_i^b from the teacher,
     mixes it with D_{i-1} by Eq. (1), samples the generator n_samples times on (RGB crop, D_i^m)
     and composes the samples into D_i; D_0 is the partial depth in box 0. With `keep`, each
-    generator stage's D_i keeps the measured depth (`keep_measured`).
+    generator stage's D_i keeps the measured depth (`keep_measured`). With `return_mask` the
+    generator is also given the stage's returns (`model.generator_return_mask`).
     """
     if composition not in COMPOSITIONS:
         raise ValueError(f"composition must be one of {COMPOSITIONS}, got {composition!r}")
@@ -300,7 +302,10 @@ def propagate(
             b = rgb_i.shape[0]
             # One batched call draws n_samples independent dropout masks per image.
             set_stage(generator, i - 1)  # model.stagenorm; a no-op without it
-            out = generator(rgb_i.repeat(n_samples, 1, 1, 1), mixed.repeat(n_samples, 1, 1, 1))[0]
+            args = [rgb_i.repeat(n_samples, 1, 1, 1), mixed.repeat(n_samples, 1, 1, 1)]
+            if return_mask:
+                args.append(part_i.repeat(n_samples, 1, 1, 1))
+            out = generator(*args)[0]
             samples = out.view(n_samples, b, *out.shape[1:])
             unc = uncertainty(samples)
             if composition == "mean":

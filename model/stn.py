@@ -24,15 +24,25 @@ from model.decoder import DEFAULT_DECODER_CHANNELS, DepthDecoder, depth_to_disp,
 from model.resnet import ResNetEncoder
 
 
-def encode_depth(depth: torch.Tensor, min_depth: float, max_depth: float) -> torch.Tensor:
+def encode_depth(
+    depth: torch.Tensor,
+    min_depth: float,
+    max_depth: float,
+    returns: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Depth (B, 1, H, W) metres, 0 = no measurement -> (B, 2, H, W) network input: log depth
     mapped to [0, 1] over [min_depth, max_depth] where measured (0 elsewhere), and the validity
     mask. The log keeps 3 m and 200 m returns in one usable range, and the mask tells a measured
-    far point from "no point"."""
+    far point from "no point".
+
+    returns: (B, 1, H, W) metres, 0 = none, or None. Given, the mask channel marks its returns
+    instead of depth > 0 (`model.generator_return_mask`): the generator's D_i^m is dense, so
+    "depth > 0" is 1 everywhere and cannot tell a LiDAR return from the scaled teacher."""
     valid = (depth > 0).to(depth.dtype)
     d = depth.clamp(min_depth, max_depth)
     logd = torch.log(d / min_depth) / math.log(max_depth / min_depth)
-    return torch.cat([logd * valid, valid], dim=1)
+    mask = valid if returns is None else (returns > 0).to(depth.dtype)
+    return torch.cat([logd * valid, mask], dim=1)
 
 
 def normalise_rgb(rgb: torch.Tensor) -> torch.Tensor:
@@ -67,6 +77,8 @@ class DepthNet(nn.Module):
     the generator's noise, kept on at test time for sampling (paper §3.3, "While testing, we
     still enable the function of dropping out"). `full_res_skip` also feeds those (dropped-out)
     features to the decoder's full-resolution stage (`DepthDecoder` full_skip).
+    forward's `returns` ((B, 1, H, W) metres, 0 = none) replaces the depth input's mask channel
+    by the returns' (`encode_depth`).
     """
 
     def __init__(
@@ -104,11 +116,13 @@ class DepthNet(nn.Module):
             full_skip=2 * stem_channels if full_res_skip else 0,
         )
 
-    def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict[int, torch.Tensor]:
+    def forward(
+        self, rgb: torch.Tensor, depth: torch.Tensor, returns: torch.Tensor | None = None
+    ) -> dict[int, torch.Tensor]:
         feats = torch.cat(
             [
                 self.rgb_stem(normalise_rgb(rgb)),
-                self.depth_stem(encode_depth(depth, self.min_depth, self.max_depth)),
+                self.depth_stem(encode_depth(depth, self.min_depth, self.max_depth, returns)),
             ],
             dim=1,
         )

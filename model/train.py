@@ -90,6 +90,7 @@ GENERATOR_PHASE_KEYS = frozenset(
         "model.mix_support",
         "model.keep_measured",
         "model.generator_full_res_skip",
+        "model.generator_return_mask",
         "model.stage_norm",
         "model.disc_width",
         "loss.gen_part_input_keep",
@@ -295,7 +296,8 @@ def generator_losses(
     partial depth. `loss.w_gen_part` adds L_part on each stage's depth against the whole partial
     depth in its crop. With `model.keep_measured` the depth passed to the next stage keeps the
     measurements of the propagation's input, as at test time (the losses score the generator's
-    own output).
+    own output). With `model.generator_return_mask` each stage's generator is also given those
+    measurements in its crop (`model.stn.encode_depth`).
     Returns (loss, logs, pairs): pairs holds, per stage, (RGB, real depth, fake depth detached)
     for the discriminator update.
     """
@@ -326,7 +328,8 @@ def generator_losses(
             prev_pad, crop(teacher_in, b), mc.mix_support, crop(partial_in, b)
         )
         set_stage(models.generator, i - 1)  # model.stagenorm; a no-op without it
-        d_i = models.generator(crop(rgb_aug, b), mixed)[0]
+        returns = crop(partial_in, b) if mc.generator_return_mask else None
+        d_i = models.generator(crop(rgb_aug, b), mixed, returns)[0]
         off = offsets(b, device=rgb.device)
         with torch.autocast(d_i.device.type, enabled=False):
             d32 = d_i.float()

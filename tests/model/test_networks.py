@@ -102,6 +102,30 @@ def test_encode_depth_channels():
     assert enc[0, 0, 0].tolist() == pytest.approx([0.0, 0.0, 1.0, 1.0])
 
 
+def test_encode_depth_mask_marks_the_returns_when_given():
+    # A dense D_i^m: depth > 0 everywhere, one return among the four pixels.
+    d = torch.tensor([[[[5.0, 10.0, 100.0, 50.0]]]])
+    returns = torch.tensor([[[[0.0, 10.0, 0.0, 0.0]]]])
+    enc = encode_depth(d, 0.1, 100.0, returns)
+    assert enc[0, 1, 0].tolist() == [0.0, 1.0, 0.0, 0.0]
+    # The depth channel still carries every pixel's depth, not only the return's.
+    assert torch.equal(enc[0, 0], encode_depth(d, 0.1, 100.0)[0, 0])
+    assert enc[0, 0, 0, 0] > 0
+
+
+def test_depthnet_output_depends_on_the_returns_mask():
+    torch.manual_seed(0)
+    net = DepthNet(18, width=8, stem_channels=4, decoder_channels=(4, 4, 8, 8, 8)).eval()
+    rgb, d = torch.rand(1, 3, 64, 96), 5 + 40 * torch.rand(1, 1, 64, 96)
+    returns = torch.zeros_like(d)
+    returns[..., 20:40, 30:60] = d[..., 20:40, 30:60]
+    with torch.no_grad():
+        plain, same = net(rgb, d)[0], net(rgb, d, torch.ones_like(d))[0]
+        masked = net(rgb, d, returns)[0]
+    assert torch.equal(plain, same)  # a mask of ones is "depth > 0" for a dense input
+    assert not torch.allclose(plain, masked)
+
+
 def test_generator_dropout_samples_differ_in_eval_mode_teacher_does_not():
     kw = {"width": 8, "stem_channels": 4, "decoder_channels": (4, 4, 8, 8, 16)}
     gen, teacher = DepthNet(**kw, dropout=0.3).eval(), DepthNet(**kw, dropout=0.0).eval()

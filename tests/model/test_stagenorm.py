@@ -181,3 +181,31 @@ def test_copy_running_to_stages_resets_the_counts():
     copy_running_to_stages(bn)
     assert bn.stage_batches.tolist() == [0, 0, 0]
     assert torch.allclose(bn.stage_mean, torch.full((3, 2), 0.7))
+
+
+@pytest.mark.parametrize("flag", [True, False])
+def test_return_mask_hands_each_generator_call_the_returns_of_its_input(monkeypatch, flag):
+    """`model.generator_return_mask`: training passes the crop of the propagation's input (the
+    partial depth, or its random crop) and `propagate` the stage's crop of the partial depth;
+    without the option no mask is passed."""
+    torch.manual_seed(0)
+    cfg = micro_config(model={"generator_return_mask": flag})
+    models, batch = LeadModels(cfg), _batch(cfg)
+    seen = []
+    forward = models.generator.forward
+
+    def spy(rgb, depth, returns=None):
+        seen.append(returns)
+        if returns is not None:
+            assert returns.shape == depth.shape and (returns > 0).any()
+            assert ((returns > 0) <= (depth > 0)).all()  # the returns lie inside D_i^m
+        return forward(rgb, depth, returns)
+
+    monkeypatch.setattr(models.generator, "forward", spy)
+    n = cfg.model.n_stages
+    rgb, part = batch.frames[:, 1], batch.partial
+    with torch.no_grad():
+        generator_losses(models, batch, cfg)
+        propagate(models.generator, rgb, part, models.teacher(rgb, part)[0], n, 2, return_mask=flag)
+    assert len(seen) == 2 * n
+    assert all((r is not None) == flag for r in seen)
