@@ -61,7 +61,8 @@ class ModelConfig(_Strict):
     # The generator's depth-mask channel marks the LiDAR's returns in its crop instead of
     # D_i^m > 0, which is 1 everywhere (D_i^m is dense): without it the generator cannot tell a
     # return from the teacher's depth around it (model.stn.encode_depth). The teacher's mask
-    # means the same, so its weights still fit. Not in the paper, whose generator sees D_i^m.
+    # means the same, so its weights still fit (measured: see the `cpu` preset). Not in the paper,
+    # whose generator sees D_i^m.
     generator_return_mask: bool = False
     # The same skip in the teacher (in no preset; not in the paper): its finest skip is
     # otherwise at 1/2, so it cannot place a return it is given at its own pixel. On the
@@ -297,6 +298,15 @@ PRESETS: dict[str, dict[str, Any]] = {
             # 0.642 / 0.610 (STN 0.640 / 0.618); full runs of seeds 0 and 3 with it pass every
             # criterion of bench/bench_lead.py (README). Off in "paper" (not in the paper).
             "stage_norm": True,
+            # ModelConfig.generator_return_mask: on the simulated benchmark (the generator phase
+            # alone on the teachers of training seeds 0-3, held-out streets, ground truth to
+            # 500 m) bench/bench_lead.py passes every criterion on all four seeds (on 0, 1 and 3
+            # without it: seed 2's STN+PPG delta1 over all valid ground truth was 0.610 against
+            # STN's 0.618, now 0.624). Outside the input the paper's full model's delta1 went
+            # from 0.619 / 0.635 / 0.582 / 0.611 to 0.626 / 0.661 / 0.600 / 0.608, but its RMSE
+            # rose from 0.844 / 0.822 / 0.833 / 0.835x MonoDepth2-P's to 0.849 / 0.856 / 0.850 /
+            # 0.881x (README). Off in "paper" (not in the paper).
+            "generator_return_mask": True,
         },
         "data": {"height": 96, "width": 160, "batch_size": 6},
         "loss": {  # see "tiny"
