@@ -61,8 +61,8 @@ class ModelConfig(_Strict):
     # The generator's depth-mask channel marks the LiDAR's returns in its crop instead of
     # D_i^m > 0, which is 1 everywhere (D_i^m is dense): without it the generator cannot tell a
     # return from the teacher's depth around it (model.stn.encode_depth). The teacher's mask
-    # means the same, so its weights still fit (measured: see the `cpu` preset). Not in the paper,
-    # whose generator sees D_i^m.
+    # means the same, so its weights still fit. Not in the paper, whose generator sees D_i^m
+    # (measured: see the `cpu` preset).
     generator_return_mask: bool = False
     # The same skip in the teacher (in no preset; not in the paper): its finest skip is
     # otherwise at 1/2, so it cannot place a return it is given at its own pixel. On the
