@@ -264,7 +264,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # (five stage crops, two discriminator passes; bench/bench_model.py, one thread, load ~2:
     # 0.94 s and 2.8 s a step). On the simulated benchmark alone with two threads, data loading
     # included, the teacher phase's 1200 steps took 13.1 min and the generator phase 12.8 min
-    # per 400 steps; a full seed-0 run of these 1200 + 800 steps took 43.2 min wall.
+    # per 400 steps; a full seed-0 run of these 1200 + 800 steps took 43.2 min wall, and one of
+    # the preset as it is now 38.3 min of training, 44.0 min with the evaluation (README).
     # 800 generator steps instead of 400: the generator's L_part was still falling (0.18 -> 0.11
     # over the 400). Each seed's generator trained again for 800 steps on its 400-step run's
     # teacher (training seeds 0-3, held-out streets, ground truth to 500 m): outside the input

@@ -302,10 +302,10 @@ def propagate(
             b = rgb_i.shape[0]
             # One batched call draws n_samples independent dropout masks per image.
             set_stage(generator, i - 1)  # model.stagenorm; a no-op without it
-            args = [rgb_i.repeat(n_samples, 1, 1, 1), mixed.repeat(n_samples, 1, 1, 1)]
-            if return_mask:
-                args.append(part_i.repeat(n_samples, 1, 1, 1))
-            out = generator(*args)[0]
+            returns = part_i.repeat(n_samples, 1, 1, 1) if return_mask else None
+            out = generator(
+                rgb_i.repeat(n_samples, 1, 1, 1), mixed.repeat(n_samples, 1, 1, 1), returns
+            )[0]
             samples = out.view(n_samples, b, *out.shape[1:])
             unc = uncertainty(samples)
             if composition == "mean":

@@ -179,7 +179,7 @@ def test_stn_propagation_rescales_a_teacher_with_the_right_relative_depth_exactl
     assert p.uncertainty is None and len(p.stages) == 5
 
 
-def _biased(rgb, depth):
+def _biased(rgb, depth, returns=None):
     """A stand-in generator that returns its input 10 % short."""
     return (0.9 * depth,)
 
