@@ -10,6 +10,7 @@ trainable on two cores with the same topology.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from model.errors import ModelError
@@ -64,10 +65,22 @@ class Bottleneck(nn.Module):
         return self.relu(out + self.shortcut(x))
 
 
+class _SubsampledPointwise(nn.Conv2d):
+    """A 1x1 strided convolution computed as subsample, then 1x1 convolution: the same result
+    and parameters. oneDNN's AVX-512 backward kernel of the strided 1x1 convolution writes out
+    of bounds below 16 input channels (torch 2.13, channels-last inputs of a few thousand
+    pixels), so narrow test and CPU networks take this path."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        sy, sx = self.stride
+        return F.conv2d(x[:, :, ::sy, ::sx], self.weight, self.bias)
+
+
 def _shortcut(cin: int, cout: int, stride: int) -> nn.Module:
     if stride == 1 and cin == cout:
         return nn.Identity()
-    return nn.Sequential(nn.Conv2d(cin, cout, 1, stride=stride, bias=False), nn.BatchNorm2d(cout))
+    conv = _SubsampledPointwise if stride > 1 and cin < 16 else nn.Conv2d
+    return nn.Sequential(conv(cin, cout, 1, stride=stride, bias=False), nn.BatchNorm2d(cout))
 
 
 # Depth -> (block type, blocks per layer): the two variants the paper reports (Tab. 1, res18/res50).
