@@ -566,7 +566,7 @@ def _intrinsics_calibrate(args, spec, calibrate_intrinsics):
 def _intrinsics_write_yaml(path: str, report: dict) -> None:
     import yaml
 
-    from rig.recording import OutputFile
+    from rig.files import OutputFile
 
     with OutputFile(path) as out:
         out.file.write(yaml.safe_dump(report, sort_keys=False).encode())
@@ -576,7 +576,7 @@ def _intrinsics_write_png(path: str, image) -> None:
     import cv2
 
     from rig.camera import CameraError
-    from rig.recording import OutputFile
+    from rig.files import OutputFile
 
     ok, buf = cv2.imencode(".png", image)
     if not ok:
@@ -723,23 +723,11 @@ def _print_simulate_summary(result) -> None:
 def _load_config_file(path, error: type[Exception] | None = None) -> dict:
     """A YAML (or JSON) file of settings as a mapping ({} when empty); `error` (default
     ModelError) is raised with a one-line message when it is not valid YAML or not a mapping."""
-    from pathlib import Path
-
-    import yaml
+    from rig.settings import read_mapping
 
     if error is None:
         from model.errors import ModelError as error
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-    except yaml.YAMLError as err:
-        raise error(f"{path}: not valid YAML ({' '.join(str(err).split())})") from None
-    except UnicodeDecodeError:
-        raise error(f"{path}: not a text file") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise error(f"{path}: expected a mapping of settings, got {type(data).__name__}")
-    return data
+    return read_mapping(path, error)
 
 
 def train_main(argv: Sequence[str] | None = None) -> int:
@@ -983,27 +971,21 @@ def build_dataset_main(argv: Sequence[str] | None = None) -> int:
 
 
 def _build_dataset_config(args: argparse.Namespace):
-    from pydantic import ValidationError
-
     from dataset.build import BuildConfig, BuildError
+    from rig.settings import validate
 
     data = _load_config_file(args.config, BuildError) if args.config else {}
     for key in ("workers", "executor"):
         if getattr(args, key) is not None:
             data[key] = getattr(args, key)
-    try:
-        return BuildConfig.model_validate(data)
-    except ValidationError as err:
-        first = err.errors()[0]
-        where = ".".join(str(x) for x in first["loc"])
-        raise BuildError(f"{args.config or 'options'}: {where}: {first['msg']}") from None
+    return validate(BuildConfig, data, args.config or "options", BuildError)
 
 
 def _build_dataset(args: argparse.Namespace) -> int:
     import yaml
 
     from dataset.build import BuildError, build_dataset
-    from dataset.store import atomic_write
+    from rig.files import atomic_write
 
     cfg = _build_dataset_config(args)
     if args.dump_config:

@@ -53,7 +53,9 @@ from dataset import store
 from dataset.errors import DatasetError
 from rig.camera import Intrinsics
 from rig.errors import LeadError
+from rig.files import atomic_write, remove_stale_temporaries
 from rig.geometry import invert, transform_points
+from rig.timebase import adjusted_gps_to_unix_ns
 
 CALIBRATION_FILE = "calibration.yaml"
 
@@ -315,7 +317,7 @@ def _store_frame(ref: FrameRef | None, ds: Path, task: LeadTask, fsync: bool) ->
         img = read_image(Path(ref.path), ref.bayer)
         if task.raw_intrinsics != task.intrinsics:
             img = undistort_image(img, task.raw_intrinsics, task.intrinsics)
-        store.atomic_write(dest, store.encode_png(img), fsync=fsync)
+        atomic_write(dest, store.encode_png(img), fsync=fsync)
     return ref.stored
 
 
@@ -386,27 +388,6 @@ class _Scan:
     view: rd.ScanView
     step_rad: float
     times_ns: np.ndarray | None  # (N,) int64 capture times, Unix ns (UTC), or None
-
-
-GPS_EPOCH_UNIX_S = 315_964_800  # 1980-01-06T00:00:00Z
-# GPS - UTC (s) from each leap second on (Unix seconds of the UTC instant it took effect).
-_GPS_LEAPS = ((1_136_073_600, 14), (1_230_768_000, 15), (1_341_100_800, 16),
-              (1_435_708_800, 17), (1_483_228_800, 18))  # fmt: skip
-
-
-def adjusted_gps_to_unix_ns(gps_time: np.ndarray) -> np.ndarray:
-    """LAS "adjusted standard GPS time" (GPS seconds - 1e9, float64) to Unix ns (UTC), int64,
-    for instants from 2006 on (earlier ones take 2006's offset)."""
-    gps_s = np.asarray(gps_time, dtype=np.float64) + 1e9
-    unix_s = gps_s + GPS_EPOCH_UNIX_S
-    offset = np.full(unix_s.shape, _GPS_LEAPS[0][1], dtype=np.float64)
-    for since, leap in _GPS_LEAPS:
-        offset[unix_s - leap >= since] = leap
-    whole = np.floor(gps_s)
-    ns = np.round((gps_s - whole) * 1e9).astype(np.int64)
-    return (
-        whole.astype(np.int64) + GPS_EPOCH_UNIX_S - offset.astype(np.int64)
-    ) * 1_000_000_000 + ns
 
 
 def _scan_times(path: str, n_points: int) -> np.ndarray | None:
@@ -568,7 +549,7 @@ def station_view(task: LeadTask, g: GroundTruthConfig, cache: Path | None = None
     view = _compute_view(task, g)
     # full disk, no permission: the other frames compute the view themselves
     with contextlib.suppress(OSError):
-        store.atomic_write(path, view.to_bytes(), fsync=False)
+        atomic_write(path, view.to_bytes(), fsync=False)
     return view
 
 
@@ -696,7 +677,7 @@ def _copy_image(src: Path | None, ds: Path, rel: str | None, fsync: bool) -> str
         return None
     if not (ds / rel).is_file():
         store.read_image(src)
-        store.atomic_write(ds / rel, Path(src).read_bytes(), fsync=fsync)
+        atomic_write(ds / rel, Path(src).read_bytes(), fsync=fsync)
     return rel
 
 
@@ -1278,7 +1259,7 @@ def build_dataset(
     cfg = cfg or BuildConfig()
     t0 = time.perf_counter()
     out = store.init_dataset(out)
-    store.remove_stale_temporaries(out)
+    remove_stale_temporaries(out)
     # Views left by a killed build are not trusted: a station's frame files may have changed
     # since. Remaking them costs a resume one view per station.
     _clear_station_cache(out)

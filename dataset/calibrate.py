@@ -13,15 +13,13 @@ the accepted stations' frames (`dataset.extrinsic`).
 
 from __future__ import annotations
 
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from dataset import calibration_file as cf
 from dataset.accumulate import (
@@ -38,9 +36,11 @@ from dataset.qa import caption, overlay, residual_histogram, write_png
 from dataset.registration import Alignment, RegistrationConfig, align
 from dataset.tls import TlsScan, read_tls
 from rig.camera import FrameFolder, Intrinsics
-from rig.capture import Capture, IntrinsicsSpec, open_capture, validation_message
+from rig.capture import Capture, IntrinsicsSpec, open_capture
+from rig.files import OutputFolder
 from rig.geometry import transform_points
 from rig.recording import open_recording
+from rig.settings import validate
 
 QA_DIR = "qa"
 Progress = Callable[[str, str], None]  # (station, step)
@@ -78,10 +78,7 @@ def config_from_dict(data: dict | None, source: str = "config") -> CalibrateConf
         return CalibrateConfig()
     if not isinstance(data, dict):
         raise CalibrationFileError(f"{source}: expected a mapping, got {type(data).__name__}")
-    try:
-        return CalibrateConfig.model_validate(data)
-    except ValidationError as err:
-        raise CalibrationFileError(f"{source}: {validation_message(err)}") from None
+    return validate(CalibrateConfig, data, source, CalibrationFileError)
 
 
 def config_dict(cfg: CalibrateConfig) -> dict:
@@ -372,30 +369,15 @@ def write_outputs(run: CalibrationRun, created_by: str = "lead-calibrate") -> li
     an error anywhere leaves the capture as it was."""
     root = run.capture.root
     doc = calibration_document(run, created_by, _kept_entries(run))
-    tmp = Path(tempfile.mkdtemp(prefix=".qa-", dir=root))
+    if not run.config.qa.enabled:
+        return [cf.save(doc, root)]
     written = []
-    try:
-        if run.config.qa.enabled:
-            for name, image in qa_pictures(run).items():
-                write_png(tmp / name, image)
-                written.append(root / QA_DIR / name)
+    with OutputFolder(root / QA_DIR) as tmp:
+        for name, image in qa_pictures(run).items():
+            write_png(tmp / name, image)
+            written.append(root / QA_DIR / name)
         path = cf.save(doc, root)
-        _replace_folder(tmp, root / QA_DIR, keep_old=not run.config.qa.enabled)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return [path, *written]
-
-
-def _replace_folder(new: Path, dest: Path, keep_old: bool) -> None:
-    if keep_old:
-        return
-    old = None
-    if dest.exists():
-        old = dest.with_name(f".{dest.name}-old-{time.time_ns()}")
-        dest.rename(old)
-    new.rename(dest)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def summary(run: CalibrationRun, truth=None) -> dict:

@@ -28,12 +28,12 @@ import os
 from pathlib import Path
 from typing import Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from dataset.errors import CalibrationFileError
-from rig.capture import FlowListDumper, IntrinsicsSpec, Matrix4, Name, validation_message
-from rig.recording import OutputFile
+from rig.capture import IntrinsicsSpec, Matrix4, Name
+from rig.files import OutputFile
+from rig.settings import dump_yaml, parse_yaml, read_yaml, validate
 
 CALIBRATION_FILE = "calibration.yaml"
 SCHEMA_VERSION = 1
@@ -115,9 +115,7 @@ class CalibrationFile(_Strict):
 
 
 def dump(calibration: CalibrationFile) -> str:
-    body = yaml.dump(
-        calibration.model_dump(mode="python"), Dumper=FlowListDumper, sort_keys=False, width=100
-    )
+    body = dump_yaml(calibration.model_dump(mode="python"))
     return "# lead-calibrate output (schema version 1): see dataset/calibration_file.py\n" + body
 
 
@@ -132,26 +130,17 @@ def save(calibration: CalibrationFile, folder: str | os.PathLike) -> Path:
 
 
 def parse(text: str, source: str = CALIBRATION_FILE) -> CalibrationFile:
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise CalibrationFileError(f"{source}: not valid YAML: {err}") from None
+    data = parse_yaml(text, source, CalibrationFileError)
     if not isinstance(data, dict):
         raise CalibrationFileError(f"{source}: expected a mapping, got {type(data).__name__}")
-    try:
-        return CalibrationFile.model_validate(data)
-    except ValidationError as err:
-        raise CalibrationFileError(f"{source}: {validation_message(err)}") from None
+    return validate(CalibrationFile, data, source, CalibrationFileError)
 
 
 def load(path: str | os.PathLike) -> CalibrationFile:
     """Read a calibration.yaml (the file, or the capture folder holding it)."""
     p = Path(path)
     p = p / CALIBRATION_FILE if p.is_dir() else p
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CalibrationFileError(f"{p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise CalibrationFileError(f"{p}: cannot be read: {err}") from None
-    return parse(text, str(p))
+    data = read_yaml(p, CalibrationFileError)
+    if not isinstance(data, dict):
+        raise CalibrationFileError(f"{p}: expected a mapping, got {type(data).__name__}")
+    return validate(CalibrationFile, data, str(p), CalibrationFileError)

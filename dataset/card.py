@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from dataset import store
+from rig.files import atomic_write
 
 CARD_FILE = "card.md"
 CARD_DIR = "card"
@@ -100,7 +101,7 @@ def histogram_picture(hists: dict[str, np.ndarray], edges: np.ndarray = HIST_EDG
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:
-    store.atomic_write(path, store.encode_png(rgb))
+    atomic_write(path, store.encode_png(rgb))
 
 
 def _spread(items: Sequence, n: int) -> list:
@@ -208,5 +209,5 @@ def write_card(
             _write_png(ds / rel, picture)
             lines += [f"![{r.id}]({rel})", ""]
     path = ds / CARD_FILE
-    store.atomic_write(path, ("\n".join(lines) + "\n").encode("utf-8"))
+    atomic_write(path, ("\n".join(lines) + "\n").encode("utf-8"))
     return path

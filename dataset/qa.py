@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 
 from rig.camera import Intrinsics, project
+from rig.files import OutputFile
 from rig.geometry import transform_points
-from rig.recording import OutputFile
 
 
 def _turbo() -> np.ndarray:

@@ -37,6 +37,8 @@ from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, ValidationE
 
 from dataset.errors import DatasetError
 from rig.camera import Intrinsics
+from rig.files import atomic_write
+from rig.settings import validation_message
 
 FORMAT_NAME = "lead-dataset"
 FORMAT_VERSION = 1
@@ -48,47 +50,10 @@ MAX_DEPTH_M = 2500.0
 KITTI_SCALE = 256.0
 KITTI_MAX_M = 65535 / KITTI_SCALE  # 255.996 m
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-_TMP_MARK = ".tmp-"
 
 
 class StoreError(DatasetError):
     """A dataset folder, manifest or sample file that does not follow the format."""
-
-
-# --- atomic files ------------------------------------------------------------------------------
-
-
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}{_TMP_MARK}{os.getpid()}")
-
-
-def atomic_write(path: str | os.PathLike, data: bytes, *, fsync: bool = True) -> Path:
-    """Write `data` to `path` through a temporary file in the same folder and a rename, so that
-    `path` is either absent, its old content, or complete. Creates the folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
-
-
-def remove_stale_temporaries(root: str | os.PathLike) -> int:
-    """Delete the temporary files a killed writer left under `root`; returns how many."""
-    n = 0
-    for p in Path(root).rglob(f".*{_TMP_MARK}*"):
-        if p.is_file():
-            p.unlink(missing_ok=True)
-            n += 1
-    return n
 
 
 # --- depth maps --------------------------------------------------------------------------------
@@ -287,9 +252,7 @@ def _parse_line(line: str, path: Path, number: int) -> SampleRecord:
     try:
         rec = SampleRecord.model_validate_json(line)
     except ValidationError as err:
-        first = err.errors()[0]
-        where = ".".join(str(x) for x in first["loc"]) or "line"
-        raise StoreError(f"{path}: line {number}: {where}: {first['msg']}") from None
+        raise StoreError(f"{path}: line {number}: {validation_message(err)}") from None
     check_sample_id(rec.id)
     if rec.split not in SPLITS:
         raise StoreError(

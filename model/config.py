@@ -16,6 +16,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.errors import ModelError
+from rig.settings import validate
 
 MixSupport = Literal["overlap", "crop", "measured"]  # Eq. (1)'s median support (model.ppg)
 
@@ -363,14 +364,8 @@ def train_config(preset: str | None = None, overrides: dict[str, Any] | None = N
         data = _merge(data, PRESETS[preset])
     if overrides:
         data = _merge(data, overrides)
-    try:
-        return TrainConfig.model_validate(data)
-    except ValueError as err:
-        raise ModelError(f"invalid training config: {err}") from err
+    return validate(TrainConfig, data, "training config", ModelError)
 
 
 def eval_config(overrides: dict[str, Any] | None = None) -> EvalConfig:
-    try:
-        return EvalConfig.model_validate(overrides or {})
-    except ValueError as err:
-        raise ModelError(f"invalid evaluation config: {err}") from err
+    return validate(EvalConfig, overrides or {}, "evaluation config", ModelError)

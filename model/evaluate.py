@@ -35,12 +35,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dataset.store import atomic_write
 from model import metrics as M
 from model.baselines import ip_basic_extend
 from model.config import EvalConfig
 from model.data import SampleSource, resize_sparse_depth
 from model.errors import ModelError
+from rig.files import atomic_write
 
 # name -> (prediction source, scale mode)
 METHODS: dict[str, tuple[str, str]] = {

@@ -26,6 +26,7 @@ from model.pose import PoseNet
 from model.ppg import COMPOSITIONS, propagate
 from model.stn import DepthNet
 from model.train import LeadModels, load_state
+from rig.settings import validate
 
 
 @dataclass(frozen=True)
@@ -62,10 +63,9 @@ def load_checkpoint(path: Path | str, device: str = "cpu") -> LoadedModel:
     """Load `model.pt` (or a training checkpoint `step_*.pt`) with weights_only=True."""
     dev = pick_device(device)
     state = load_state(Path(path), dev)
-    try:
-        cfg = TrainConfig.model_validate(state["config"])
-    except ValueError as err:
-        raise ModelError(f"{path}: the stored config is not valid: {err}") from err
+    cfg = validate(
+        TrainConfig, state["config"], f"{path}: the stored config is not valid", ModelError
+    )
     models = LeadModels(cfg)
     weights = state["models"]
     if state.get("kind") == "training":  # a full LeadModels state dict

@@ -39,7 +39,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dataset.store import atomic_write
 from model.config import TrainConfig
 from model.data import FrameDataset, SampleSource, StepBatches, make_loader, with_neighbours
 from model.errors import ModelError
@@ -69,6 +68,8 @@ from model.ppg import (
 )
 from model.stagenorm import copy_running_to_stages, restart_stage_averages, set_stage, stage_norm
 from model.stn import DepthNet
+from rig.files import atomic_write
+from rig.settings import validate
 
 CHECKPOINT_FORMAT = 1
 
@@ -503,10 +504,7 @@ def load_teacher(
     if not path.is_file():
         raise ModelError(f"{path}: no such checkpoint (expected an earlier run's model.pt)")
     state = load_state(path, device)
-    try:
-        src = TrainConfig.model_validate(state.get("config"))
-    except ValueError as err:
-        raise ModelError(f"{path}: its config is not valid ({err})") from None
+    src = validate(TrainConfig, state.get("config"), f"{path}: its config is not valid", ModelError)
     differ = config_changes(
         cfg.model_dump(mode="json"), src.model_dump(mode="json"), GENERATOR_PHASE_KEYS
     )

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from rig.errors import CameraError
+from rig.files import atomic_write
 
 _DIST_LENGTHS = (0, 4, 5, 8)
 
@@ -638,14 +639,6 @@ def _encode(image: np.ndarray, fmt: str, bayer: str | None, jpeg_quality: int) -
     return buf.tobytes()
 
 
-def _write_atomic(path: Path, data: bytes, written: list[Path]) -> None:
-    tmp = path.with_name(f".tmp-{path.name}")
-    written.append(tmp)
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-    written[-1] = path
-
-
 def write_frames(
     folder: str | os.PathLike,
     images: Iterable[np.ndarray],
@@ -693,14 +686,14 @@ def write_frames(
             if count >= ts.size:
                 raise CameraError(f"write_frames: more images than the {ts.size} timestamps")
             data = _encode(image, fmt, pattern, jpeg_quality)
-            _write_atomic(folder / f"frame_{count:06d}{suffix}", data, written)
+            written.append(atomic_write(folder / f"frame_{count:06d}{suffix}", data, fsync=False))
             count += 1
         if count != ts.size:
             raise CameraError(f"write_frames: {count} images for {ts.size} timestamps")
         rows = "".join(f"{p.name},{int(t)}\n" for p, t in zip(written, ts))
         csv_text = ",".join(_CSV_HEADER) + "\n" + rows
         paths = list(written)
-        _write_atomic(folder / TIMESTAMPS_FILE, csv_text.encode(), written)
+        written.append(atomic_write(folder / TIMESTAMPS_FILE, csv_text.encode(), fsync=False))
     except BaseException:
         for p in written:
             p.unlink(missing_ok=True)

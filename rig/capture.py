@@ -27,13 +27,13 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from rig.camera import Intrinsics
 from rig.errors import RigError
+from rig.files import OutputFile
 from rig.geometry import GeometryError, as_transform
-from rig.recording import OutputFile
+from rig.settings import dump_yaml, parse_yaml, read_yaml, validate
 
 RIG_FILE = "rig.yaml"
 SCHEMA_VERSION = 1
@@ -160,29 +160,12 @@ class RigSpec(_Strict):
         return self
 
 
-def validation_message(err: ValidationError) -> str:
-    parts = []
-    for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key"
-        parts.append(f"{loc}: {msg}")
-    return "; ".join(parts)
-
-
 def parse_rig(text: str, source: str = RIG_FILE) -> RigSpec:
     """Validate rig.yaml text; CaptureError naming `source` and each bad key otherwise."""
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise CaptureError(f"{source}: not valid YAML: {err}") from None
+    data = parse_yaml(text, source, CaptureError)
     if not isinstance(data, dict):
         raise CaptureError(f"{source}: expected a mapping at the top, got {type(data).__name__}")
-    try:
-        return RigSpec.model_validate(data)
-    except ValidationError as err:
-        raise CaptureError(f"{source}: {validation_message(err)}") from None
+    return validate(RigSpec, data, source, CaptureError)
 
 
 def rig_path(path: str | os.PathLike) -> Path:
@@ -194,25 +177,13 @@ def rig_path(path: str | os.PathLike) -> Path:
 def load_rig(path: str | os.PathLike) -> RigSpec:
     """Read and validate rig.yaml (path: the file or its capture folder)."""
     p = rig_path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CaptureError(f"{p}: no such file (a capture folder needs a {RIG_FILE})") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise CaptureError(f"{p}: cannot be read: {err}") from None
-    return parse_rig(text, str(p))
+    if not p.exists():
+        raise CaptureError(f"{p}: no such file (a capture folder needs a {RIG_FILE})")
+    data = read_yaml(p, CaptureError)
+    if not isinstance(data, dict):
+        raise CaptureError(f"{p}: expected a mapping at the top, got {type(data).__name__}")
+    return validate(RigSpec, data, str(p), CaptureError)
 
-
-class FlowListDumper(yaml.SafeDumper):
-    pass
-
-
-def _flow_list(dumper: yaml.SafeDumper, data: list):
-    flow = all(not isinstance(x, list | dict) for x in data)
-    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
-
-
-FlowListDumper.add_representer(list, _flow_list)
 
 _HEADER = """\
 # Capture description (schema version 1): see docs/capture-layout.md.
@@ -224,10 +195,7 @@ _HEADER = """\
 
 def dump_rig(spec: RigSpec) -> str:
     """rig.yaml text of a spec (a comment header, then the keys in schema order)."""
-    body = yaml.dump(
-        spec.model_dump(mode="python"), Dumper=FlowListDumper, sort_keys=False, width=100
-    )
-    return _HEADER + body
+    return _HEADER + dump_yaml(spec.model_dump(mode="python"))
 
 
 def save_rig(spec: RigSpec, path: str | os.PathLike) -> Path:

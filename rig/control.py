@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 from rig.errors import ControlError, SyncError
+from rig.timebase import days_in_month
 
 SOF = 0xAA
 PROTOCOL_VERSION = 1
@@ -320,9 +321,6 @@ class GenericAck:
         return GenericAck(data[0])
 
 
-_DAYS_IN_MONTH = (0, 31, 29, 31, 30, 31, 30, 31, 31, 30, 31, 30, 31)
-
-
 @dataclass(frozen=True)
 class UtcTime:
     """A UTC time to whole seconds, as an NMEA RMC sentence gives it (the PPS edge gives the
@@ -340,9 +338,7 @@ class UtcTime:
             raise SyncError(f"year must be 2000 to 2255, got {self.year}")
         if not 1 <= self.month <= 12:
             raise SyncError(f"month must be 1 to 12, got {self.month}")
-        dim = _DAYS_IN_MONTH[self.month]
-        if self.month == 2 and not calendar.isleap(self.year):
-            dim = 28
+        dim = days_in_month(self.year, self.month)
         if not 1 <= self.day <= dim:
             raise SyncError(
                 f"day must be 1 to {dim} in {self.year}-{self.month:02d}, got {self.day}"

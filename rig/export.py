@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from rig.errors import FormatError
+from rig.files import OutputFile
 from rig.livox import LidarPoints, TimestampType, decode_datagrams
-from rig.recording import OutputFile, Recording, open_recording
+from rig.recording import Recording, open_recording
 
 # --- PLY -----------------------------------------------------------------------------------------
 

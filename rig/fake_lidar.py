@@ -10,7 +10,7 @@ What it streams is a `ReplayPackets`: the payloads of a real capture at their or
 (`ReplayPackets.from_capture`), or any payloads the caller builds (`from_payloads`, e.g. with
 `rig.livox.encode_packets`). The replay loops; each later pass shifts the stamps by the length of
 the capture so that time keeps running forward. After a set-UTC command the packets switch to
-timestamp type 3 (the GPS UTC struct, `rig.livox.ns_to_gps_stamp`) counted from the UTC it was
+timestamp type 3 (the GPS UTC struct, `rig.timebase.ns_to_gps_stamp`) counted from the UTC it was
 given, and the status word reports GPS sync, as a real sensor does once its PPS and RMC arrive.
 
 Safety: the fake only ever sends to 127.0.0.0/8. A handshake naming another host address is
@@ -58,9 +58,9 @@ from rig.livox import (
     HEADER_SIZE,
     LidarStatus,
     TimestampType,
-    ns_to_gps_stamp,
     stamps_to_ns,
 )
+from rig.timebase import ns_to_gps_stamp
 
 TELE15_PACKET_SPACING_NS = 96 * 4_160  # median spacing of the real capture's point packets
 FAKE_BROADCAST_CODE = "FAKETELE1500001"  # 14-character "serial" + suffix 1, like a real code

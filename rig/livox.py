@@ -12,13 +12,13 @@ follow at the sensor's point interval, and all returns of a multi-return sample 
 
 from __future__ import annotations
 
-import calendar
 from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
 
 from rig.errors import PacketError
+from rig.timebase import gps_stamp_to_ns, gps_stamp_valid
 
 HEADER_SIZE = 18
 PROTOCOL_VERSION = 5
@@ -339,74 +339,6 @@ class LidarStatus:
 
 
 # --- timestamps ----------------------------------------------------------------------------------
-
-
-def _days_from_civil(y: np.ndarray, m: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Days since 1970-01-01 of a proleptic Gregorian date, vectorised (H. Hinnant's algorithm)."""
-    y = y - (m <= 2)
-    era = np.floor_divide(y, 400)
-    yoe = y - era * 400
-    mp = (m + 9) % 12
-    doy = (153 * mp + 2) // 5 + d - 1
-    doe = yoe * 365 + yoe // 4 - yoe // 100 + doy
-    return era * 146097 + doe - 719468
-
-
-_DAYS_IN_MONTH = np.array([0, 31, 29, 31, 30, 31, 30, 31, 31, 30, 31, 30, 31])
-
-
-def gps_stamp_valid(raw: np.ndarray) -> np.ndarray:
-    """Which raw u64 stamps of timestamp type 3 hold a possible UTC date and time."""
-    raw = raw.astype(np.uint64)
-    month = ((raw >> 8) & 0xFF).astype(np.int64)
-    day = ((raw >> 16) & 0xFF).astype(np.int64)
-    hour = ((raw >> 24) & 0xFF).astype(np.int64)
-    us = (raw >> 32).astype(np.int64)
-    year = (raw & 0xFF).astype(np.int64) + 2000
-    month_ok = (month >= 1) & (month <= 12)
-    leap = (year % 4 == 0) & ((year % 100 != 0) | (year % 400 == 0))
-    dim = _DAYS_IN_MONTH[np.where(month_ok, month, 0)] - ((month == 2) & ~leap)
-    return month_ok & (day >= 1) & (day <= dim) & (hour < 24) & (us < 3_600_000_000)
-
-
-def gps_stamp_to_ns(raw: np.ndarray) -> np.ndarray:
-    """Raw u64 stamps of timestamp type 3 (the UTC struct) to ns since the Unix epoch (int64)."""
-    raw = np.asarray(raw).astype(np.uint64)
-    year = (raw & 0xFF).astype(np.int64) + 2000
-    month = ((raw >> 8) & 0xFF).astype(np.int64)
-    day = ((raw >> 16) & 0xFF).astype(np.int64)
-    hour = ((raw >> 24) & 0xFF).astype(np.int64)
-    us = (raw >> 32).astype(np.int64)
-    days = _days_from_civil(year, month, day)
-    return (days * 86_400 + hour * 3_600) * 1_000_000_000 + us * 1_000
-
-
-def ns_to_gps_stamp(ns: np.ndarray | int) -> np.ndarray:
-    """ns since the Unix epoch to raw u64 stamps of timestamp type 3 (sub-microsecond truncated)."""
-    ns = np.atleast_1d(np.asarray(ns, np.int64))
-    hour_start_s = (ns // 3_600_000_000_000) * 3_600
-    us = (ns - hour_start_s * 1_000_000_000) // 1_000
-    t = hour_start_s.astype("datetime64[s]")
-    years = t.astype("datetime64[Y]").astype(np.int64) + 1970
-    months = t.astype("datetime64[M]").astype(np.int64) % 12 + 1
-    days = (t.astype("datetime64[D]") - t.astype("datetime64[M]")).astype(np.int64) + 1
-    hours = (t - t.astype("datetime64[D]")).astype(np.int64) // 3_600
-    if np.any((years < 2000) | (years > 2255)):
-        raise PacketError(
-            f"GPS time stamps hold years 2000 to 2255, got {years.min()}..{years.max()}"
-        )
-    return (
-        (years - 2000).astype(np.uint64)
-        | months.astype(np.uint64) << np.uint64(8)
-        | days.astype(np.uint64) << np.uint64(16)
-        | hours.astype(np.uint64) << np.uint64(24)
-        | us.astype(np.uint64) << np.uint64(32)
-    )
-
-
-def utc_to_ns(year: int, month: int, day: int, hour: int, microsecond: int) -> int:
-    """The set-UTC request's fields (4-digit year) as ns since the Unix epoch."""
-    return calendar.timegm((year, month, day, hour, 0, 0)) * 1_000_000_000 + microsecond * 1_000
 
 
 def stamps_to_ns(raw: np.ndarray, timestamp_type: np.ndarray) -> np.ndarray:

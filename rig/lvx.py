@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from rig.errors import FormatError, PacketError
+from rig.files import OutputFile
 from rig.livox import (
     DATA_TYPES,
     HEADER_DTYPE,
@@ -37,10 +38,10 @@ from rig.livox import (
     PacketBatch,
     TimestampType,
     decode_datagrams,
-    gps_stamp_valid,
     stamps_to_ns,
 )
-from rig.recording import OutputFile, frame_starts
+from rig.recording import frame_starts
+from rig.timebase import gps_stamp_valid
 
 SIGNATURE = b"livox_tech"
 MAGIC = 0xAC0EA767

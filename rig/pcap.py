@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from rig.errors import FormatError, PacketError
+from rig.files import OutputFile
 from rig.livox import (
     PAYLOAD_SIZE_BY_TYPE,
     PacketBatch,
@@ -36,7 +37,6 @@ from rig.livox import (
     decode_datagrams,
     gather_rows,
 )
-from rig.recording import OutputFile
 
 LIVOX_DATA_PORT = 56001
 LIVOX_POINT_SOURCE_PORT = 60001

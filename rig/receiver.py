@@ -43,6 +43,7 @@ from rig.livox import (
     TimestampType,
     stamps_to_ns,
 )
+from rig.timebase import gps_stamp_ok
 
 DEFAULT_RCVBUF = 8 * 1024 * 1024
 SLOT_SIZE = 2048  # room for one datagram; larger ones are truncated by the kernel, counted bad
@@ -58,14 +59,12 @@ _SIZE_BY_TYPE = tuple(int(s) for s in PAYLOAD_SIZE_BY_TYPE)  # a tuple indexes f
 _NS_STAMP_TYPES = frozenset(
     int(t) for t in (TimestampType.NO_SYNC, TimestampType.PTP, TimestampType.PPS)
 )
-_DIM = (0, 31, 29, 31, 30, 31, 30, 31, 31, 30, 31, 30, 31)
 
 
 def _gps_stamp_ok(buf: bytearray, pos: int) -> bool:
     """The UTC struct of a timestamp-type-3 header at `pos` holds a possible date and time."""
-    month, day, hour = buf[pos + 11], buf[pos + 12], buf[pos + 13]
     us = int.from_bytes(buf[pos + 14 : pos + 18], "little")
-    return 1 <= month <= 12 and 1 <= day <= _DIM[month] and hour < 24 and us < 3_600_000_000
+    return gps_stamp_ok(buf[pos + 10] + 2000, buf[pos + 11], buf[pos + 12], buf[pos + 13], us)
 
 
 @dataclass(frozen=True)

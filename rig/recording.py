@@ -13,7 +13,6 @@ Times are integer nanoseconds on the sensor's clock (see `rig.livox.stamps_to_ns
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import math
 import os
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.errors import FormatError, RigError
+from rig.errors import FormatError
 from rig.livox import (
     DATA_TYPES,
     PACKET_RECORD,
@@ -34,64 +33,6 @@ from rig.livox import (
 )
 
 DEFAULT_FRAME_NS = 50_000_000  # LVX frame length, and the window `Recording.frames` uses for pcap
-
-
-# --- writing -------------------------------------------------------------------------------------
-
-
-class OutputError(RigError, OSError):
-    """An output file that cannot be created (missing folder, a file where a folder should be,
-    no permission). Also an OSError, for callers that catch those."""
-
-
-class OutputFile:
-    """A file written under a temporary name in the target's folder and renamed at the end.
-
-    Usage: `with OutputFile(path) as out: out.file.write(...)`. On a clean exit the temporary file
-    replaces `path`; on an exception (or `discard()`) it is removed, so a reader never sees a
-    partial or corrupt output file.
-    """
-
-    def __init__(self, path: str | os.PathLike) -> None:
-        self.path = Path(path)
-        self.temp_path = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        try:
-            self.file = open(self.temp_path, "wb")  # noqa: SIM115 - closed in commit/discard
-        except OSError as err:
-            # Name the path the caller asked for, not the temporary name.
-            raise OutputError(f"cannot write {self.path}: {err.strerror}") from err
-        self.done = False
-
-    def commit(self) -> None:
-        if self.done:
-            return
-        self.done = True
-        try:
-            self.file.close()
-            os.replace(self.temp_path, self.path)
-        except BaseException:
-            self._remove()
-            raise
-
-    def discard(self) -> None:
-        if self.done:
-            return
-        self.done = True
-        self.file.close()
-        self._remove()
-
-    def _remove(self) -> None:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.temp_path)
-
-    def __enter__(self) -> OutputFile:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.commit()
-        else:
-            self.discard()
 
 
 # --- records -------------------------------------------------------------------------------------

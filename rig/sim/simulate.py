@@ -35,11 +35,11 @@ from rig.capture import (
     save_rig,
 )
 from rig.errors import RigError
+from rig.files import TEMP_MARK, OutputFile, replace_folder, temp_path
 from rig.geometry import invert, make_T, random_perturbation
 from rig.livox import TimestampType
 from rig.lvx import DEVICE_TYPE_TELE15, LvxDevice, LvxWriter
 from rig.pcap import LIVOX_DATA_PORT, LIVOX_IMU_SOURCE_PORT, LIVOX_POINT_SOURCE_PORT, PcapWriter
-from rig.recording import OutputFile
 from rig.sim import camera as simcam
 from rig.sim import tele15, vz2000
 from rig.sim.nmea import GeoOrigin, rmc_log
@@ -132,7 +132,7 @@ def simulate(
         raise RigError(f"{out}: folder is not empty (use --force to replace it)")
     created = _make_parents(out)
     _remove_stale_partials(out)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    tmp = temp_path(out)
     shutil.rmtree(tmp, ignore_errors=True)
     try:
         tmp.mkdir()
@@ -143,9 +143,7 @@ def simulate(
         stages, counts = _simulate_into(
             tmp, p, int(seed), formats, bayer, time_sync, progress or _noop
         )
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
+        replace_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         _remove_created(created)
@@ -180,7 +178,7 @@ def _remove_created(top: Path | None) -> None:
 
 def _remove_stale_partials(out: Path) -> None:
     """Temporary folders of earlier runs for the same OUT whose process is gone (killed hard)."""
-    for tmp in out.parent.glob(f".{out.name}.partial-*"):
+    for tmp in out.parent.glob(f".{out.name}{TEMP_MARK}*"):
         try:
             pid = int(tmp.name.rsplit("-", 1)[1])
             os.kill(pid, 0)

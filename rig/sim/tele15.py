@@ -33,12 +33,12 @@ from rig.livox import (
     cartesian_samples,
     encode_packets,
     imu_samples,
-    ns_to_gps_stamp,
 )
 from rig.sim.presets import rng_for
 from rig.sim.raycast import Caster, surface_albedo
 from rig.sim.scene import Scene
 from rig.sim.trajectory import Trajectory, imu_readings
+from rig.timebase import ns_to_gps_stamp
 
 POINT_INTERVAL_NS = DATA_TYPES[2].point_interval_ns  # 4160
 POINTS_PER_PACKET = DATA_TYPES[2].points_per_packet  # 96

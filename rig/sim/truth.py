@@ -16,11 +16,11 @@ from pathlib import Path
 from typing import Annotated
 
 import numpy as np
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from rig.capture import CaptureError, FlowListDumper, Matrix4, Name, RelPath, validation_message
-from rig.recording import OutputFile
+from rig.capture import CaptureError, Matrix4, Name, RelPath
+from rig.files import OutputFile
+from rig.settings import dump_yaml, read_yaml, validate
 
 TRUTH_DIR = "truth"
 TRUTH_FILE = "truth.yaml"
@@ -87,9 +87,7 @@ class Truth(_Strict):
 
 def save_truth(truth: Truth, truth_dir: Path) -> Path:
     p = truth_dir / TRUTH_FILE
-    text = yaml.dump(
-        truth.model_dump(mode="python"), Dumper=FlowListDumper, sort_keys=False, width=100
-    )
+    text = dump_yaml(truth.model_dump(mode="python"))
     with OutputFile(p) as out:
         out.file.write(text.encode("utf-8"))
     return p
@@ -100,16 +98,7 @@ def load_truth(path: str | os.PathLike) -> Truth:
     p = Path(path)
     if p.is_dir():
         p = p / TRUTH_FILE if (p / TRUTH_FILE).is_file() else p / TRUTH_DIR / TRUTH_FILE
-    try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CaptureError(f"{p}: no such file") from None
-    except yaml.YAMLError as err:
-        raise CaptureError(f"{p}: not valid YAML: {err}") from None
-    try:
-        return Truth.model_validate(data)
-    except ValidationError as err:
-        raise CaptureError(f"{p}: {validation_message(err)}") from None
+    return validate(Truth, read_yaml(p, CaptureError), str(p), CaptureError)
 
 
 def write_trajectory(path: Path, t_ns: np.ndarray, T_world_lidar: np.ndarray) -> None:

@@ -20,13 +20,10 @@ from pathlib import Path
 import laspy
 import numpy as np
 
-from rig.recording import OutputFile
+from rig.files import OutputFile
 from rig.sim.raycast import Caster, surface_albedo
 from rig.sim.scene import Scene
-
-GPS_EPOCH_UNIX_S = 315_964_800  # 1980-01-06 in Unix seconds
-GPS_LEAP_S = 18  # GPS - UTC since 2017
-ADJUSTED_GPS_OFFSET_S = 1e9  # LAS "adjusted standard GPS time" = GPS seconds - 1e9
+from rig.timebase import unix_ns_to_adjusted_gps
 
 
 @dataclass(frozen=True)
@@ -65,15 +62,6 @@ def scan_grid(step_deg: float, model: VZ2000Model = VZ2000Model()) -> tuple[np.n
     lo, hi = model.elevation_deg
     el = np.linspace(lo, hi, round((hi - lo) / step_deg) + 1)
     return az, el
-
-
-def unix_ns_to_adjusted_gps(t_ns: np.ndarray) -> np.ndarray:
-    return (
-        (np.asarray(t_ns, np.int64) // 1000) * 1e-6
-        - GPS_EPOCH_UNIX_S
-        + GPS_LEAP_S
-        - ADJUSTED_GPS_OFFSET_S
-    )
 
 
 def scan(

@@ -345,7 +345,7 @@ def test_stations_without_an_accepted_calibration_give_no_test_samples(tiny_capt
 
 
 def test_las_gps_time_converts_to_unix_ns_across_leap_seconds():
-    from dataset.build import adjusted_gps_to_unix_ns
+    from rig.timebase import adjusted_gps_to_unix_ns
 
     # GPS seconds = Unix seconds - 315964800 + (GPS - UTC); LAS adjusted = GPS seconds - 1e9.
     unix = np.array([1_483_228_799, 1_483_228_800, 1_721_135_363, 1_300_000_000])
@@ -360,7 +360,8 @@ def test_scan_times_of_a_las_file_are_read_back_on_the_unix_clock(tmp_path):
     import datetime as dt
 
     from dataset.build import _scan_times
-    from rig.sim.vz2000 import TlsScan, unix_ns_to_adjusted_gps, write_las, write_ply
+    from rig.sim.vz2000 import TlsScan, write_las, write_ply
+    from rig.timebase import unix_ns_to_adjusted_gps
 
     rng = np.random.default_rng(0)
     t_ns = np.sort(rng.integers(1_721_135_363_000_000_000, 1_721_135_366_000_000_000, 500))

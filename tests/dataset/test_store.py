@@ -18,6 +18,7 @@ from dataset.store import (
     StoreError,
 )
 from rig.camera import Intrinsics
+from rig.files import atomic_write, remove_stale_temporaries
 
 
 def _depth(seed=0, shape=(40, 60), far=2500.0) -> np.ndarray:
@@ -107,7 +108,7 @@ def _write_sample_files(ds, rec: SampleRecord, seed: int) -> None:
     for rel in (rec.image, rec.prev_image, rec.next_image):
         if rel and not (ds / rel).exists():
             img = rng.integers(0, 256, (40, 60, 3), dtype=np.uint8)
-            store.atomic_write(ds / rel, store.encode_png(img))
+            atomic_write(ds / rel, store.encode_png(img))
     store.write_depth(ds / rec.partial_depth, _depth(seed))
     if rec.gt:
         store.write_depth(ds / rec.gt, _depth(seed + 100))
@@ -206,7 +207,7 @@ def test_complete_records_and_stale_temporaries(tmp_path):
     (ds / recs[2].partial_depth).unlink()
     assert [r.id for r in store.complete_records(ds, recs)] == ["cap_0000", "cap_0001"]
     (ds / "partial" / ".cap_0002.tif.tmp-123").write_bytes(b"half")
-    assert store.remove_stale_temporaries(ds) == 1
+    assert remove_stale_temporaries(ds) == 1
     assert not list((ds / "partial").glob(".*"))
 
 

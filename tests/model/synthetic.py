@@ -208,12 +208,12 @@ def write_dataset(
         ManifestWriter,
         SampleRecord,
         SourceRecord,
-        atomic_write,
         encode_png,
         init_dataset,
         write_depth,
         write_splits,
     )
+    from rig.files import atomic_write
 
     ds = Path(ds)
     init_dataset(ds)

@@ -13,10 +13,10 @@ import pytest
 
 from rig.errors import FormatError, PacketError
 from rig.export import CSV_COLUMNS, convert_recording, read_ply, write_csv, write_las, write_ply
+from rig.files import OutputError
 from rig.livox import LidarPoints, decode_datagrams
 from rig.lvx import LvxReader
 from rig.pcap import PcapReader
-from rig.recording import OutputError
 from tests.conftest import (
     PTP_T0,
     REAL_CAPTURE,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rig import livox
+from rig import livox, timebase
 from rig.errors import PacketError
 from tests.conftest import (
     DATA_TYPE_LAYOUT,
@@ -164,15 +164,15 @@ def test_gps_stamps_become_unix_ns():
     batch = decode_rows(pk.rows)
     assert batch.packets["timestamp_ns"].tolist() == expect
     assert batch.points.timestamp_ns[1] == expect[0] + 4160
-    assert livox.gps_stamp_to_ns(np.array(stamps, np.uint64)).tolist() == expect
-    assert livox.ns_to_gps_stamp(np.array(expect)).tolist() == stamps
-    assert livox.utc_to_ns(2024, 9, 17, 15, 2_875_299_964) == expect[0]
+    assert timebase.gps_stamp_to_ns(np.array(stamps, np.uint64)).tolist() == expect
+    assert timebase.ns_to_gps_stamp(np.array(expect)).tolist() == stamps
+    assert timebase.utc_to_ns(2024, 9, 17, 15, 2_875_299_964) == expect[0]
 
 
 def test_gps_stamps_know_leap_years():
     ok = [gps_stamp(2024, 2, 29, 0, 0), gps_stamp(2000, 2, 29, 0, 0), gps_stamp(2023, 2, 28, 0, 0)]
     bad = [gps_stamp(2023, 2, 29, 0, 0), gps_stamp(2100, 2, 29, 0, 0), gps_stamp(2023, 4, 31, 0, 0)]
-    valid = livox.gps_stamp_valid(np.array(ok + bad, np.uint64))
+    valid = timebase.gps_stamp_valid(np.array(ok + bad, np.uint64))
     assert valid.tolist() == [True] * 3 + [False] * 3
     pk = make_packets(2, 1, raw_stamps=np.array(bad[:1], np.uint64), timestamp_type=3)
     with pytest.raises(PacketError, match="timestamp type 3 with stamp"):

@@ -14,9 +14,9 @@ from rig.livox import (
     decode_datagrams,
     encode_packets,
     imu_samples,
-    ns_to_gps_stamp,
 )
 from rig.receiver import BAD_REASONS, UdpReceiver, source_runs
+from rig.timebase import ns_to_gps_stamp
 
 SPACING = 96 * 4_160  # type-2 packet spacing, ns
 

@@ -189,7 +189,7 @@ def test_bad_arguments(tmp_path):
 
 
 def test_leftovers_of_a_killed_run_are_removed(tmp_path):
-    stale = tmp_path / ".cap.partial-999999999"  # no such process
+    stale = tmp_path / ".cap.tmp-999999999"  # no such process
     stale.mkdir()
     (stale / "half.pcap").write_bytes(b"x")
     simulate(tmp_path / "cap", MICRO, 0)
