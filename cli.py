@@ -524,7 +524,7 @@ def intrinsics_main(argv: Sequence[str] | None = None) -> int:
 
 
 def _intrinsics_calibrate(args, spec, calibrate_intrinsics):
-    from rig.camera import FrameFolder
+    from rig.frames import FrameFolder
 
     frames = FrameFolder(args.frames, bayer=args.bayer, raw_shape=args.raw_shape)
     picked = range(0, len(frames), args.every)

@@ -312,7 +312,8 @@ def _store_frame(ref: FrameRef | None, ds: Path, task: LeadTask, fsync: bool) ->
         return None
     dest = ds / ref.stored
     if not dest.is_file():
-        from rig.camera import read_image, undistort_image
+        from rig.camera import undistort_image
+        from rig.frames import read_image
 
         img = read_image(Path(ref.path), ref.bayer)
         if task.raw_intrinsics != task.intrinsics:
@@ -645,7 +646,8 @@ def _station_motion(
     """(paths of the frames read, their times (K,) int64 on the LiDAR clock, and their
     `dataset.render.motion_masks` (K, H, W)) of a station's frames in the stored camera. A
     frame that cannot be read is left out."""
-    from rig.camera import read_image, undistort_image
+    from rig.camera import undistort_image
+    from rig.frames import read_image
 
     st, raw, intr = task.station, task.raw_intrinsics, task.intrinsics
     images, times, used = [], [], []
@@ -822,8 +824,8 @@ def plan_capture(
     `load_calibration`) supplies the calibrated camera, T_cam_lidar and the accepted stations;
     without one the rig.yaml values are used and there are no test samples. `skip(id)`: samples
     already built (their LiDAR window is not shipped to a worker)."""
-    from rig.camera import FrameFolder
     from rig.capture import open_capture
+    from rig.frames import FrameFolder
 
     cap = open_capture(capture_dir)
     name = store.check_sample_id(cap.root.resolve().name)
@@ -935,7 +937,7 @@ def _frame_travel(cap, frame_utc_ns: np.ndarray, name: str, notes: list[str]) ->
     integrated between the frames' times; the LiDAR clock is GNSS time), NaN where unknown.
     frame_utc_ns: (F,) int64 frame times on the LiDAR clock."""
     from rig.errors import SyncError
-    from rig.gnss import read_speed_track, travelled_m
+    from rig.nmea import read_speed_track, travelled_m
 
     out = np.full((len(frame_utc_ns), 2), np.nan)
     if cap.rig.gnss is None or len(frame_utc_ns) < 2:

@@ -35,9 +35,10 @@ from dataset.extrinsic import RefineConfig, Refinement, prepare, refine
 from dataset.qa import caption, overlay, residual_histogram, write_png
 from dataset.registration import Alignment, RegistrationConfig, align
 from dataset.tls import TlsScan, read_tls
-from rig.camera import FrameFolder, Intrinsics
+from rig.camera import Intrinsics
 from rig.capture import Capture, IntrinsicsSpec, open_capture
 from rig.files import OutputFolder
+from rig.frames import FrameFolder
 from rig.geometry import transform_points
 from rig.recording import open_recording
 from rig.settings import validate

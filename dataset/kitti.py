@@ -347,7 +347,7 @@ def drive_travel(drive_dir: str | Path, cam: str = "02") -> dict[str, tuple[floa
 
     The pose network's translation is the chord between the frames, this is the arc; at 10 Hz
     on a road's curves they differ by well under a per cent."""
-    from rig.gnss import SpeedTrack, travelled_m
+    from rig.nmea import SpeedTrack, travelled_m
 
     drive_dir = Path(drive_dir)
     oxts_dir, img_dir = drive_dir / "oxts", drive_dir / f"image_{cam}"

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 from rig.errors import ControlError, SyncError
-from rig.timebase import days_in_month
+from rig.timebase import UtcTime
 
 SOF = 0xAA
 PROTOCOL_VERSION = 1
@@ -322,56 +322,6 @@ class GenericAck:
 
 
 @dataclass(frozen=True)
-class UtcTime:
-    """A UTC time to whole seconds, as an NMEA RMC sentence gives it (the PPS edge gives the
-    sub-second part). year: 4 digits, 2000-2255 (the request carries year - 2000 in one byte)."""
-
-    year: int
-    month: int
-    day: int
-    hour: int
-    minute: int
-    second: int
-
-    def __post_init__(self) -> None:
-        if not 2000 <= self.year <= 2255:
-            raise SyncError(f"year must be 2000 to 2255, got {self.year}")
-        if not 1 <= self.month <= 12:
-            raise SyncError(f"month must be 1 to 12, got {self.month}")
-        dim = days_in_month(self.year, self.month)
-        if not 1 <= self.day <= dim:
-            raise SyncError(
-                f"day must be 1 to {dim} in {self.year}-{self.month:02d}, got {self.day}"
-            )
-        if not (0 <= self.hour <= 23 and 0 <= self.minute <= 59 and 0 <= self.second <= 59):
-            raise SyncError(
-                f"time of day must be 00:00:00 to 23:59:59, got "
-                f"{self.hour:02d}:{self.minute:02d}:{self.second:02d}"
-            )
-
-    @property
-    def microsecond_of_hour(self) -> int:
-        """(minute * 60 + second) * 1e6, as the SDK's RMC parser fills the set-UTC request."""
-        return (self.minute * 60 + self.second) * 1_000_000
-
-    def to_ns(self) -> int:
-        """ns since the Unix epoch."""
-        return (
-            calendar.timegm((self.year, self.month, self.day, self.hour, self.minute, self.second))
-            * 1_000_000_000
-        )
-
-    @staticmethod
-    def from_ns(ns: int) -> UtcTime:
-        """The UTC time of `ns` since the Unix epoch, fractional seconds dropped."""
-        t = time.gmtime(ns // 1_000_000_000)
-        return UtcTime(t.tm_year, t.tm_mon, t.tm_mday, t.tm_hour, t.tm_min, t.tm_sec)
-
-    def to_request(self) -> SetUtcRequest:
-        return SetUtcRequest(self.year, self.month, self.day, self.hour, self.microsecond_of_hour)
-
-
-@dataclass(frozen=True)
 class SetUtcRequest:
     """The set-UTC command body (cmd set 1, id 0x0A): u8 year - 2000, u8 month, u8 day, u8 hour,
     u32 microseconds since the start of that hour. year: 4 digits here."""
@@ -383,6 +333,11 @@ class SetUtcRequest:
     microsecond: int
 
     SIZE = 8
+
+    @staticmethod
+    def of(utc: UtcTime) -> SetUtcRequest:
+        """The request that sets `utc` (whole seconds, as the SDK's RMC parser fills it)."""
+        return SetUtcRequest(utc.year, utc.month, utc.day, utc.hour, utc.microsecond_of_hour)
 
     def pack(self) -> bytes:
         self._check()
@@ -632,7 +587,7 @@ class LidarControl:
 
     def set_utc(self, utc: UtcTime | SetUtcRequest) -> None:
         """Send the set-UTC command; the LiDAR applies it at the next PPS edge."""
-        request = utc if isinstance(utc, SetUtcRequest) else utc.to_request()
+        request = utc if isinstance(utc, SetUtcRequest) else SetUtcRequest.of(utc)
         self._check_ret(SET_UTC, self._request(SET_UTC, request.pack()))
 
     def heartbeat(self) -> HeartbeatAck:

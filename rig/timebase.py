@@ -10,10 +10,12 @@ and the conversions from the clocks the sensors keep.
 from __future__ import annotations
 
 import calendar
+import time
+from dataclasses import dataclass
 
 import numpy as np
 
-from rig.errors import PacketError
+from rig.errors import PacketError, SyncError
 
 GPS_EPOCH_UNIX_S = 315_964_800  # 1980-01-06T00:00:00Z
 ADJUSTED_GPS_OFFSET_S = 1e9  # LAS "adjusted standard GPS time" = GPS seconds - 1e9
@@ -88,6 +90,53 @@ def days_from_civil(y: np.ndarray, m: np.ndarray, d: np.ndarray) -> np.ndarray:
 def utc_to_ns(year: int, month: int, day: int, hour: int, microsecond: int) -> int:
     """A UTC date, hour and microseconds into the hour (4-digit year) as Unix ns."""
     return calendar.timegm((year, month, day, hour, 0, 0)) * 1_000_000_000 + microsecond * 1_000
+
+
+@dataclass(frozen=True)
+class UtcTime:
+    """A UTC time to whole seconds, as an NMEA RMC sentence gives it (the PPS edge gives the
+    sub-second part). year: 4 digits, 2000-2255 (the request carries year - 2000 in one byte)."""
+
+    year: int
+    month: int
+    day: int
+    hour: int
+    minute: int
+    second: int
+
+    def __post_init__(self) -> None:
+        if not 2000 <= self.year <= 2255:
+            raise SyncError(f"year must be 2000 to 2255, got {self.year}")
+        if not 1 <= self.month <= 12:
+            raise SyncError(f"month must be 1 to 12, got {self.month}")
+        dim = days_in_month(self.year, self.month)
+        if not 1 <= self.day <= dim:
+            raise SyncError(
+                f"day must be 1 to {dim} in {self.year}-{self.month:02d}, got {self.day}"
+            )
+        if not (0 <= self.hour <= 23 and 0 <= self.minute <= 59 and 0 <= self.second <= 59):
+            raise SyncError(
+                f"time of day must be 00:00:00 to 23:59:59, got "
+                f"{self.hour:02d}:{self.minute:02d}:{self.second:02d}"
+            )
+
+    @property
+    def microsecond_of_hour(self) -> int:
+        """(minute * 60 + second) * 1e6, as the SDK's RMC parser fills the set-UTC request."""
+        return (self.minute * 60 + self.second) * 1_000_000
+
+    def to_ns(self) -> int:
+        """ns since the Unix epoch."""
+        return (
+            calendar.timegm((self.year, self.month, self.day, self.hour, self.minute, self.second))
+            * 1_000_000_000
+        )
+
+    @staticmethod
+    def from_ns(ns: int) -> UtcTime:
+        """The UTC time of `ns` since the Unix epoch, fractional seconds dropped."""
+        t = time.gmtime(ns // 1_000_000_000)
+        return UtcTime(t.tm_year, t.tm_mon, t.tm_mday, t.tm_hour, t.tm_min, t.tm_sec)
 
 
 # --- Livox timestamp type 3 ------------------------------------------------------------------------

@@ -17,9 +17,9 @@ import pytest
 
 import cli
 from rig.fake_lidar import FakeTele15, ReplayPackets
-from rig.gnss import format_rmc
 from rig.livox import TimestampType, cartesian_samples, encode_packets, imu_samples
 from rig.lvx import LvxReader
+from rig.nmea import format_rmc
 from rig.pcap import PcapReader
 from rig.recording import open_recording
 

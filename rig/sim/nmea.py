@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.gnss import format_rmc
+from rig.nmea import format_rmc
 from rig.sim.trajectory import Trajectory
 
 EARTH_RADIUS_M = 6_378_137.0

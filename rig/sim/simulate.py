@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rig.camera import Intrinsics, write_frames
+from rig.camera import Intrinsics
 from rig.capture import (
     LAYOUT,
     CameraSpec,
@@ -36,6 +36,7 @@ from rig.capture import (
 )
 from rig.errors import RigError
 from rig.files import TEMP_MARK, OutputFile, replace_folder, temp_path
+from rig.frames import write_frames
 from rig.geometry import invert, make_T, random_perturbation
 from rig.livox import TimestampType
 from rig.lvx import DEVICE_TYPE_TELE15, LvxDevice, LvxWriter

@@ -583,7 +583,7 @@ def test_frame_travel_without_gnss_or_without_fixes_is_unknown_and_noted(tmp_pat
     from types import SimpleNamespace
 
     from dataset.build import _frame_travel
-    from rig.gnss import format_rmc
+    from rig.nmea import format_rmc
 
     frames = 1_713_598_036_000_000_000 + np.arange(4, dtype=np.int64) * 100_000_000
     no_gnss = SimpleNamespace(rig=SimpleNamespace(gnss=None))

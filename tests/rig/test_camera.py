@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from rig import camera as cam
+from rig import frames as fr
 from rig.camera import CameraError, Intrinsics
 
 DIST5 = (-0.28, 0.09, 0.0012, -0.0008, -0.015)
@@ -246,31 +247,31 @@ def _block_interiors(h: int, w: int, block: int = 8) -> np.ndarray:
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 def test_demosaic_restores_known_colours(pattern, dtype):
     rgb = _blocks(48, 64, dtype)
-    raw = cam.mosaic(rgb, pattern)
+    raw = fr.mosaic(rgb, pattern)
     assert raw.shape == (48, 64) and raw.dtype == dtype
-    layout = cam.BAYER_LAYOUTS[pattern]
+    layout = fr.BAYER_LAYOUTS[pattern]
     for k, colour in enumerate(layout):  # the top-left 2x2 holds the named colours
         i, j = divmod(k, 2)
         assert raw[i, j] == rgb[i, j, "RGB".index(colour)]
-    out = cam.demosaic(raw, pattern)
+    out = fr.demosaic(raw, pattern)
     assert out.shape == rgb.shape and out.dtype == dtype
     mask = _block_interiors(48, 64)
     assert np.abs(out[mask].astype(np.int64) - rgb[mask]).max() <= 1
-    for other in set(cam.BAYER_LAYOUTS) - {pattern}:  # any other pattern gets colours wrong
-        wrong = cam.demosaic(raw, other)
+    for other in set(fr.BAYER_LAYOUTS) - {pattern}:  # any other pattern gets colours wrong
+        wrong = fr.demosaic(raw, other)
         assert np.abs(wrong[mask].astype(np.int64) - rgb[mask]).max() > 10
 
 
 def test_bayer_pattern_names():
-    assert cam.bayer_pattern("rggb") == "RG" and cam.bayer_pattern("gb") == "GB"
+    assert fr.bayer_pattern("rggb") == "RG" and fr.bayer_pattern("gb") == "GB"
     with pytest.raises(CameraError, match="unknown Bayer pattern 'XY'"):
-        cam.bayer_pattern("XY")
+        fr.bayer_pattern("XY")
     with pytest.raises(CameraError, match="single-channel"):
-        cam.demosaic(np.zeros((4, 4, 3), np.uint8), "RG")
+        fr.demosaic(np.zeros((4, 4, 3), np.uint8), "RG")
     with pytest.raises(CameraError, match="single-channel"):
-        cam.demosaic(np.zeros((4, 4), np.float32), "RG")
+        fr.demosaic(np.zeros((4, 4), np.float32), "RG")
     with pytest.raises(CameraError, match="expected an RGB image"):
-        cam.mosaic(np.zeros((4, 4), np.uint8), "RG")
+        fr.mosaic(np.zeros((4, 4), np.uint8), "RG")
 
 
 # --- frames folders -----------------------------------------------------------------------------
@@ -286,7 +287,7 @@ def _smooth_rgb(h: int, w: int, dtype=np.uint8, shift: int = 0) -> np.ndarray:
 
 
 def _check_folder(folder, expected, **kwargs):
-    frames = cam.FrameFolder(folder, **kwargs)
+    frames = fr.FrameFolder(folder, **kwargs)
     assert len(frames) == len(expected)
     assert np.array_equal(frames.timestamps_ns, STAMPS)
     assert [f.timestamp_ns for f in frames] == STAMPS.tolist()
@@ -300,7 +301,7 @@ def test_png_round_trip(tmp_path, dtype, grey):
     images = [_smooth_rgb(30, 40, dtype, shift=k) for k in range(3)]
     if grey:
         images = [im[..., 1] for im in images]
-    paths = cam.write_frames(tmp_path, images, STAMPS, fmt="png")
+    paths = fr.write_frames(tmp_path, images, STAMPS, fmt="png")
     assert [p.suffix for p in paths] == [".png"] * 3
     for got, want in zip(_check_folder(tmp_path, images, size=(40, 30)), images):
         assert got.dtype == dtype and np.array_equal(got, want)
@@ -311,7 +312,7 @@ def test_jpeg_round_trip_within_tolerance(tmp_path, grey):
     images = [_smooth_rgb(48, 64, shift=k) for k in range(3)]
     if grey:
         images = [im[..., 0] for im in images]
-    cam.write_frames(tmp_path, images, STAMPS, fmt="jpg", jpeg_quality=95)
+    fr.write_frames(tmp_path, images, STAMPS, fmt="jpg", jpeg_quality=95)
     for got, want in zip(_check_folder(tmp_path, images), images):
         assert got.shape == want.shape and got.dtype == np.uint8
         diff = np.abs(got.astype(int) - want)
@@ -323,12 +324,12 @@ def test_jpeg_round_trip_within_tolerance(tmp_path, grey):
 @pytest.mark.parametrize("fmt", ["bayer-png", "raw"])
 def test_bayer_round_trip(tmp_path, pattern, dtype, fmt):
     images = [_blocks(32, 48, dtype, seed=k) for k in range(3)]
-    cam.write_frames(tmp_path, images, STAMPS, fmt=fmt, bayer=pattern)
+    fr.write_frames(tmp_path, images, STAMPS, fmt=fmt, bayer=pattern)
     bits = 8 if dtype == np.uint8 else 16
     raw_shape = (48, 32, bits) if fmt == "raw" else None
     # Without demosaicing the stored mosaic comes back as is.
-    plain = cam.FrameFolder(tmp_path, raw_shape=raw_shape)
-    assert np.array_equal(plain.load(0), cam.mosaic(images[0], pattern))
+    plain = fr.FrameFolder(tmp_path, raw_shape=raw_shape)
+    assert np.array_equal(plain.load(0), fr.mosaic(images[0], pattern))
     mask = _block_interiors(32, 48)
     loaded = _check_folder(tmp_path, images, bayer=pattern, raw_shape=raw_shape)
     for got, want in zip(loaded, images):
@@ -338,10 +339,10 @@ def test_bayer_round_trip(tmp_path, pattern, dtype, fmt):
 
 def test_raw_with_fewer_significant_bits(tmp_path):
     mosaic = (_blocks(16, 16, np.uint16)[..., 0] >> 4).astype(np.uint16)  # 12-bit values
-    cam.write_frames(tmp_path, [mosaic] * 3, STAMPS, fmt="raw", bayer=None)
-    frames = cam.FrameFolder(tmp_path, raw_shape=cam.RawFormat(16, 16, 12))
+    fr.write_frames(tmp_path, [mosaic] * 3, STAMPS, fmt="raw", bayer=None)
+    frames = fr.FrameFolder(tmp_path, raw_shape=fr.RawFormat(16, 16, 12))
     assert np.array_equal(frames.load(1), mosaic)
-    frames = cam.FrameFolder(tmp_path, raw_shape=(16, 16, 10))
+    frames = fr.FrameFolder(tmp_path, raw_shape=(16, 16, 10))
     with pytest.raises(CameraError, match="exceed the declared 10-bit depth"):
         frames.load(0)
 
@@ -351,7 +352,7 @@ def _write_csv(folder, text):
 
 
 def _valid_folder(tmp_path):
-    cam.write_frames(tmp_path, [_smooth_rgb(8, 8)] * 3, STAMPS, fmt="png")
+    fr.write_frames(tmp_path, [_smooth_rgb(8, 8)] * 3, STAMPS, fmt="png")
     return tmp_path
 
 
@@ -382,50 +383,50 @@ def test_bad_timestamps_csv(tmp_path, csv_text, message):
     folder = _valid_folder(tmp_path)
     _write_csv(folder, csv_text)
     with pytest.raises(CameraError, match=message):
-        cam.FrameFolder(folder)
+        fr.FrameFolder(folder)
 
 
 def test_bad_folders_and_images(tmp_path):
     with pytest.raises(CameraError, match="not a folder of camera frames"):
-        cam.FrameFolder(tmp_path / "absent")
+        fr.FrameFolder(tmp_path / "absent")
     with pytest.raises(CameraError, match=r"no timestamps.csv \(is this a frames folder\?\)"):
-        cam.FrameFolder(tmp_path)
+        fr.FrameFolder(tmp_path)
     folder = _valid_folder(tmp_path / "ok")
     with pytest.raises(CameraError, match="unknown Bayer pattern 'RB'"):
-        cam.FrameFolder(folder, bayer="RB")
+        fr.FrameFolder(folder, bayer="RB")
     with pytest.raises(CameraError, match="expected a 9x8 image, found 8x8"):
-        cam.FrameFolder(folder, size=(9, 8)).load(0)
+        fr.FrameFolder(folder, size=(9, 8)).load(0)
     with pytest.raises(CameraError, match="expected a single-channel Bayer mosaic, found 3"):
-        cam.FrameFolder(folder, bayer="RG").load(0)
+        fr.FrameFolder(folder, bayer="RG").load(0)
     with pytest.raises(IndexError, match="out of range"):
-        cam.FrameFolder(folder).frame(3)
+        fr.FrameFolder(folder).frame(3)
     (folder / "frame_000001.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     with pytest.raises(CameraError, match=r"frame_000001\.png: not a readable image"):
-        cam.FrameFolder(folder).load(1)
-    frames = cam.FrameFolder(folder)
+        fr.FrameFolder(folder).load(1)
+    frames = fr.FrameFolder(folder)
     (folder / "frame_000002.png").unlink()
     with pytest.raises(CameraError, match=r"frame_000002\.png is missing"):
         frames.load(2)
 
 
 def test_bad_raw_and_jpeg_inputs(tmp_path):
-    cam.write_frames(tmp_path / "raw", [np.zeros((4, 6), np.uint16)] * 3, STAMPS, fmt="raw")
+    fr.write_frames(tmp_path / "raw", [np.zeros((4, 6), np.uint16)] * 3, STAMPS, fmt="raw")
     with pytest.raises(CameraError, match=r"need raw_shape=\(width, height, bits\)"):
-        cam.FrameFolder(tmp_path / "raw")
+        fr.FrameFolder(tmp_path / "raw")
     with pytest.raises(CameraError, match="expected 60 bytes for a 6x5 16-bit raw frame, found 48"):
-        cam.FrameFolder(tmp_path / "raw", raw_shape=(6, 5, 16)).load(0)
+        fr.FrameFolder(tmp_path / "raw", raw_shape=(6, 5, 16)).load(0)
     with pytest.raises(CameraError, match=r"bits must be 8 or 10\.\.16"):
-        cam.FrameFolder(tmp_path / "raw", raw_shape=(6, 4, 24))
+        fr.FrameFolder(tmp_path / "raw", raw_shape=(6, 4, 24))
     with pytest.raises(CameraError, match=r"expected \(width, height\[, bits\]\)"):
-        cam.FrameFolder(tmp_path / "raw", raw_shape=(6,))
-    cam.write_frames(tmp_path / "jpg", [np.zeros((4, 6), np.uint8)] * 3, STAMPS, fmt="jpg")
+        fr.FrameFolder(tmp_path / "raw", raw_shape=(6,))
+    fr.write_frames(tmp_path / "jpg", [np.zeros((4, 6), np.uint8)] * 3, STAMPS, fmt="jpg")
     with pytest.raises(CameraError, match="cannot be stored as lossy JPEG"):
-        cam.FrameFolder(tmp_path / "jpg", bayer="GB").load(0)
+        fr.FrameFolder(tmp_path / "jpg", bayer="GB").load(0)
     (tmp_path / "bmp").mkdir()
     (tmp_path / "bmp" / "a.bmp").write_bytes(b"BM")
     _write_csv(tmp_path / "bmp", "file,timestamp_ns\na.bmp,1\n")
     with pytest.raises(CameraError, match=r"unsupported image type '\.bmp'"):
-        cam.FrameFolder(tmp_path / "bmp").load(0)
+        fr.FrameFolder(tmp_path / "bmp").load(0)
 
 
 def test_writer_rejects_bad_input_and_leaves_nothing(tmp_path):
@@ -451,29 +452,29 @@ def test_writer_rejects_bad_input_and_leaves_nothing(tmp_path):
     for k, (kwargs, message) in enumerate(cases):
         folder = tmp_path / f"case{k}"
         with pytest.raises(CameraError, match=message):
-            cam.write_frames(folder, **kwargs)
+            fr.write_frames(folder, **kwargs)
         assert not folder.exists() or list(folder.iterdir()) == [], message
 
 
 def test_writer_refuses_to_overwrite_unless_asked(tmp_path):
-    cam.write_frames(tmp_path, [_smooth_rgb(8, 8)] * 3, STAMPS)
+    fr.write_frames(tmp_path, [_smooth_rgb(8, 8)] * 3, STAMPS)
     with pytest.raises(CameraError, match=r"already holds timestamps\.csv"):
-        cam.write_frames(tmp_path, [_smooth_rgb(8, 8)] * 3, STAMPS)
+        fr.write_frames(tmp_path, [_smooth_rgb(8, 8)] * 3, STAMPS)
     new = [_smooth_rgb(8, 8, shift=5)] * 3
-    cam.write_frames(tmp_path, new, STAMPS, overwrite=True)
-    assert np.array_equal(cam.FrameFolder(tmp_path).load(0), new[0])
+    fr.write_frames(tmp_path, new, STAMPS, overwrite=True)
+    assert np.array_equal(fr.FrameFolder(tmp_path).load(0), new[0])
     with pytest.raises(CameraError, match="2 images for 3"):
-        cam.write_frames(tmp_path, new[:2], STAMPS, overwrite=True)
+        fr.write_frames(tmp_path, new[:2], STAMPS, overwrite=True)
     assert not (tmp_path / "timestamps.csv").exists()  # no stale index over half-new frames
 
 
 def test_camera_frame_loads_lazily(tmp_path):
     images = [_smooth_rgb(8, 8, shift=k) for k in range(3)]
-    cam.write_frames(tmp_path, images, STAMPS)
-    frame = cam.FrameFolder(tmp_path).frame(1)
+    fr.write_frames(tmp_path, images, STAMPS)
+    frame = fr.FrameFolder(tmp_path).frame(1)
     assert frame.timestamp_ns == STAMPS[1] and frame.path.name == "frame_000001.png"
     assert np.array_equal(frame.image(), images[1])
     # Pixels are read on each image() call, not when the folder is opened.
-    cam.write_frames(tmp_path / "other", images[::-1], STAMPS)
+    fr.write_frames(tmp_path / "other", images[::-1], STAMPS)
     (tmp_path / "other" / "frame_000000.png").replace(frame.path)
     assert np.array_equal(frame.image(), images[2])

@@ -218,7 +218,7 @@ def test_lead_intrinsics_command(tmp_path, views, capsys):
     import yaml
 
     from cli import intrinsics_main
-    from rig.camera import write_frames
+    from rig.frames import write_frames
 
     _, images = views
     stamps = np.arange(len(images), dtype=np.int64) * 100_000_000

@@ -15,6 +15,7 @@ from rig import control as c
 from rig.errors import ControlError, SyncError
 from rig.fake_lidar import FakeTele15, ReplayPackets
 from rig.livox import cartesian_samples, encode_packets
+from rig.timebase import UtcTime
 
 # Published frames (facts, from the Livox reference notes and OpenPyLivox's comments/constants).
 SET_UTC_2020_09_10_1715 = bytes.fromhex("AA0117000000006439010A14090A1100E9A435D0337994")
@@ -38,9 +39,9 @@ def reframe(buf: bytes, *, pre: bytes | None = None, fix_crc16=True, fix_crc32=T
 
 
 def test_set_utc_test_vector_reproduced_exactly():
-    utc = c.UtcTime(2020, 9, 10, 17, 15, 0)
+    utc = UtcTime(2020, 9, 10, 17, 15, 0)
     assert utc.microsecond_of_hour == 900_000_000
-    assert c.set_utc_frame(utc.to_request(), seq=0) == SET_UTC_2020_09_10_1715
+    assert c.set_utc_frame(c.SetUtcRequest.of(utc), seq=0) == SET_UTC_2020_09_10_1715
     assert c.crc16(SET_UTC_2020_09_10_1715[:7]) == 0x3964
     assert c.crc32(SET_UTC_2020_09_10_1715[:-4]) == 0x947933D0
 
@@ -101,7 +102,7 @@ def test_set_utc_request_fields_round_trip_through_ns():
     assert c.SetUtcRequest.unpack(req.pack()) == req
     hour = datetime(2024, 2, 29, 23, tzinfo=UTC).timestamp()
     assert req.to_ns() == int(hour) * 10**9 + 1_234_567_890_000
-    utc = c.UtcTime.from_ns(req.to_ns())
+    utc = UtcTime.from_ns(req.to_ns())
     assert (utc.year, utc.month, utc.day, utc.hour, utc.minute, utc.second) == (
         2024,
         2,
@@ -164,9 +165,9 @@ def test_bad_command_bodies(call, message):
 
 def test_utc_time_rejects_impossible_times():
     with pytest.raises(SyncError, match="time of day must be"):
-        c.UtcTime(2024, 1, 1, 24, 0, 0)
+        UtcTime(2024, 1, 1, 24, 0, 0)
     with pytest.raises(SyncError, match="year must be 2000 to 2255, got 1999"):
-        c.UtcTime(1999, 1, 1, 0, 0, 0)
+        UtcTime(1999, 1, 1, 0, 0, 0)
 
 
 # --- the client against the fake sensor ----------------------------------------------------------
@@ -213,7 +214,7 @@ def test_connect_heartbeat_sampling_set_utc_disconnect(fake):
         assert wait_for(lambda: ctl.heartbeats_acked >= 2)
         ctl.start_sampling()
         assert fake.sampling
-        ctl.set_utc(c.UtcTime(2024, 9, 17, 15, 47, 55))
+        ctl.set_utc(UtcTime(2024, 9, 17, 15, 47, 55))
         assert fake.utc_request == c.SetUtcRequest(2024, 9, 17, 15, 2_875_000_000)
         ctl.stop_sampling()
         assert not fake.sampling

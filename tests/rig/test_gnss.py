@@ -10,27 +10,26 @@ import pytest
 from rig import control as c
 from rig.errors import ControlError, SyncError
 from rig.fake_lidar import FakeTele15, ReplayPackets
-from rig.gnss import (
-    MPS_PER_KNOT,
-    GnssTimeSync,
-    SpeedTrack,
-    format_rmc,
-    nmea_checksum,
-    open_serial,
-    parse_rmc,
-    read_speed_track,
-    rmc_set_utc_request,
-    speed_track,
-    split_sentence,
-    travelled_m,
-)
+from rig.gnss import GnssTimeSync, open_serial, rmc_set_utc_request
 from rig.livox import (
     TimestampType,
     cartesian_samples,
     decode_datagrams,
     encode_packets,
 )
+from rig.nmea import (
+    MPS_PER_KNOT,
+    SpeedTrack,
+    format_rmc,
+    nmea_checksum,
+    parse_rmc,
+    read_speed_track,
+    speed_track,
+    split_sentence,
+    travelled_m,
+)
 from rig.receiver import UdpReceiver
+from rig.timebase import UtcTime
 
 # The widely published example sentence (NMEA 0183 references) with its checksum 6A.
 CLASSIC = "$GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,230394,003.1,W*6A"
@@ -52,7 +51,7 @@ def test_checksum_matches_published_sentences():
 def test_parse_rmc_fields():
     fix = parse_rmc(CLASSIC + "\r\n")
     assert fix.talker == "GP" and fix.valid
-    assert fix.utc == c.UtcTime(2094, 3, 23, 12, 35, 19)  # ddmmyy: 2000 + yy, as the SDK does
+    assert fix.utc == UtcTime(2094, 3, 23, 12, 35, 19)  # ddmmyy: 2000 + yy, as the SDK does
     assert fix.lat_deg == pytest.approx(48 + 7.038 / 60)
     assert fix.lon_deg == pytest.approx(11 + 31.0 / 60)
     assert (fix.speed_knots, fix.course_deg, fix.fraction_s) == (22.4, 84.4, 0.0)
@@ -71,7 +70,7 @@ def test_fractional_seconds_are_dropped_and_gnrmc_is_accepted():
     rmc = sentence("GNRMC,235959.87,A,3348.123,S,15112.456,W,1.5,270.0,311223,,,D")
     fix = parse_rmc(rmc)
     assert fix.talker == "GN" and fix.fraction_s == pytest.approx(0.87)
-    assert fix.utc == c.UtcTime(2023, 12, 31, 23, 59, 59)
+    assert fix.utc == UtcTime(2023, 12, 31, 23, 59, 59)
     assert fix.lat_deg < 0 and fix.lon_deg < 0
     assert rmc_set_utc_request(rmc).microsecond == (59 * 60 + 59) * 1_000_000
 
@@ -115,7 +114,7 @@ def test_format_rmc_round_trip():
     line = format_rmc(utc_ns, -33.8688, 151.2093, 12.5, 359.99)
     assert line.startswith("$GPRMC,154755.29,A,") and line[-3] == "*"
     fix = parse_rmc(line)
-    assert fix.valid and fix.utc == c.UtcTime.from_ns(utc_ns)
+    assert fix.valid and fix.utc == UtcTime.from_ns(utc_ns)
     assert fix.fraction_s == pytest.approx(0.29)
     assert fix.lat_deg == pytest.approx(-33.8688, abs=1e-7)
     assert fix.lon_deg == pytest.approx(151.2093, abs=1e-7)
@@ -200,7 +199,7 @@ def test_speed_track_skips_what_is_not_a_usable_fix(tmp_path):
 def test_gnss_sync_over_loop_url_with_mixed_sentences_and_garbage():
     port = open_serial("loop://", 9600, timeout_s=0.05)
     assert (port.baudrate, port.bytesize, port.parity, port.stopbits) == (9600, 8, "N", 1)
-    times: list[c.UtcTime] = []
+    times: list[UtcTime] = []
     sync = GnssTimeSync(port, on_time=times.append)
     t1 = format_rmc(1_600_000_000 * 10**9, 48.1, 11.5)
     t2 = format_rmc(1_600_000_001 * 10**9, 48.1, 11.5, talker="GN")
@@ -222,7 +221,7 @@ def test_gnss_sync_over_loop_url_with_mixed_sentences_and_garbage():
         deadline = time.monotonic() + 3.0
         while sync.lines < len(stream) and time.monotonic() < deadline:
             time.sleep(0.01)
-    assert times == [c.UtcTime.from_ns(1_600_000_000 * 10**9), c.UtcTime.from_ns(1_600_000_001 * 10**9)]  # fmt: skip
+    assert times == [UtcTime.from_ns(1_600_000_000 * 10**9), UtcTime.from_ns(1_600_000_001 * 10**9)]  # fmt: skip
     assert (sync.lines, sync.rmc, sync.void, sync.bad, sync.other, sync.synced) == (
         8,
         3,

@@ -10,12 +10,12 @@ import laspy
 import numpy as np
 import pytest
 
-from rig.camera import FrameFolder
 from rig.capture import CaptureError, open_capture, parse_rig
 from rig.errors import RigError
+from rig.frames import FrameFolder
 from rig.geometry import invert, rotation_angle_deg, translation_error_m
-from rig.gnss import parse_rmc
 from rig.livox import TimestampType
+from rig.nmea import parse_rmc
 from rig.recording import open_recording, summarize
 from rig.sim import get_preset, load_truth, simulate
 from rig.sim.vz2000 import read_ply_xyz
