@@ -17,6 +17,7 @@ $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	@echo "setting up $(VENV) (log: $(LOG))"
 	@( $(BIN)/python -m pip install --upgrade pip \
+	   && $(BIN)/python -m pip uninstall -y -q opencv-python-headless opencv-python \
 	   && $(BIN)/python -m pip install "$(TORCH_SPEC)" \
 	   && $(BIN)/python -m pip install -e ".[dev,train,ray]" ) > $(LOG) 2>&1 \
 	   || { tail -n 40 $(LOG); echo "set-up failed; see $(LOG)"; exit 1; }
