@@ -184,12 +184,12 @@ def _record(args: argparse.Namespace) -> int:
                 sync = GnssTimeSync.open(args.gnss, args.baud, control=control)
             dst = (host_ip or (args.host_ip or "0.0.0.0"), rx.port)
             if out.suffix.lower() == ".pcap":
-                from rig.pcap import PcapWriter
+                from rig.recording import PcapWriter
 
                 writer = PcapWriter(out)
                 sink = lambda batch: write_batch_pcap(writer, batch, dst)  # noqa: E731
             else:
-                from rig.lvx import LvxDevice, LvxWriter
+                from rig.recording import LvxDevice, LvxWriter
 
                 writer = LvxWriter(out, [LvxDevice(broadcast_code=code, device_type=2)], 50)
                 sink = lambda batch: write_batch_lvx(writer, batch)  # noqa: E731
@@ -421,7 +421,7 @@ def convert_main(argv: Sequence[str] | None = None) -> int:
     _recording_args(parser)
 
     def body(args: argparse.Namespace) -> int:
-        from rig.export import convert_recording
+        from rig.recording import convert_recording
 
         progress, done = _convert_progress()
         try:

@@ -32,8 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from rig import livox  # noqa: E402
-from rig.lvx import LvxDevice, LvxReader, LvxWriter  # noqa: E402
-from rig.pcap import PcapReader  # noqa: E402
+from rig.recording import LvxDevice, LvxReader, LvxWriter, PcapReader  # noqa: E402
 
 REAL_CAPTURE = ROOT.parent / "shared/data/livox_tele15_small.pcap"
 POINT_SPACING_NS = 96 * livox.POINT_INTERVAL_NS_EXTENDED  # 399,360 ns

@@ -60,6 +60,7 @@ from rig.livox import (
     TimestampType,
     stamps_to_ns,
 )
+from rig.recording import PcapReader
 from rig.timebase import ns_to_gps_stamp
 
 TELE15_PACKET_SPACING_NS = 96 * 4_160  # median spacing of the real capture's point packets
@@ -108,10 +109,8 @@ class ReplayPackets:
 
     @staticmethod
     def from_capture(path: str | os.PathLike, *, port: int | None = None) -> ReplayPackets:
-        """The Livox datagrams of a pcap/pcapng capture (read with `rig.pcap.PcapReader`) at their
+        """The Livox datagrams of a pcap/pcapng capture (read with `rig.recording.PcapReader`) at their
         capture spacing. port: keep only datagrams to this UDP port (None: every Livox datagram)."""
-        from rig.pcap import PcapReader
-
         payloads: list[bytes] = []
         stamps: list[np.ndarray] = []
         for chunk in PcapReader(path, port=port).datagram_chunks():

@@ -199,14 +199,15 @@ class LidarPoints:
         """Tag bits 1-0, noise judged by position: 0 normal, 1 high, 2 moderate, 3 low confidence."""
         return self.tag & 3
 
-    def select(self, mask: np.ndarray) -> LidarPoints:
+    def select(self, index: np.ndarray | slice) -> LidarPoints:
+        """The points at `index` (a boolean mask, indices or a slice)."""
         return LidarPoints(
-            self.xyz[mask],
-            self.reflectivity[mask],
-            self.tag[mask],
-            self.return_index[mask],
-            self.timestamp_ns[mask],
-            self.valid[mask],
+            self.xyz[index],
+            self.reflectivity[index],
+            self.tag[index],
+            self.return_index[index],
+            self.timestamp_ns[index],
+            self.valid[index],
         )
 
     @staticmethod
@@ -243,6 +244,10 @@ class ImuSamples:
 
     def __len__(self) -> int:
         return len(self.timestamp_ns)
+
+    def select(self, index: np.ndarray | slice) -> ImuSamples:
+        """The samples at `index` (a boolean mask, indices or a slice)."""
+        return ImuSamples(self.timestamp_ns[index], self.gyro[index], self.acc[index])
 
     @staticmethod
     def empty() -> ImuSamples:

@@ -420,7 +420,7 @@ def source_runs(batch: DatagramBatch) -> list[tuple[int, int, tuple[str, int]]]:
 
 
 def write_batch_pcap(writer, batch: DatagramBatch, dst: tuple[str, int]) -> None:
-    """Append a batch to a `rig.pcap.PcapWriter` in arrival order, each datagram with its real
+    """Append a batch to a `rig.recording.PcapWriter` in arrival order, each datagram with its real
     source address and receive time."""
     for lo, hi, src in source_runs(batch):
         writer.write_datagrams(
@@ -434,5 +434,5 @@ def write_batch_pcap(writer, batch: DatagramBatch, dst: tuple[str, int]) -> None
 
 
 def write_batch_lvx(writer, batch: DatagramBatch, device_index: int = 0) -> None:
-    """Append a batch to a `rig.lvx.LvxWriter` as packages of device `device_index`."""
+    """Append a batch to a `rig.recording.LvxWriter` as packages of device `device_index`."""
     writer.write_datagrams(batch.buffer, batch.offsets, batch.lengths, device_index)

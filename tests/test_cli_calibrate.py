@@ -145,7 +145,7 @@ def _flatten_to_a_wall(capture, x_mm: int = 15_000) -> None:
     """Rewrite the capture's Tele-15 pcap so that every point lies on one wall facing the
     sensor (x = x_mm in the lidar frame; y, z kept inside the 15 degree cone), timestamps and
     everything else unchanged, and replace ScanPos001's scan by the same wall (tls frame)."""
-    from rig.pcap import PcapReader, PcapWriter
+    from rig.recording import PcapReader, PcapWriter
 
     rng = np.random.default_rng(3)
     pcap = capture / "lidar" / "tele15.pcap"

@@ -12,8 +12,7 @@ from pathlib import Path
 import pytest
 
 import cli
-from rig.lvx import LvxReader
-from rig.pcap import PcapReader
+from rig.recording import LvxReader, PcapReader
 from tests.conftest import (
     PTP_T0,
     REAL_CAPTURE,

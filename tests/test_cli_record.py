@@ -18,10 +18,8 @@ import pytest
 import cli
 from rig.fake_lidar import FakeTele15, ReplayPackets
 from rig.livox import TimestampType, cartesian_samples, encode_packets, imu_samples
-from rig.lvx import LvxReader
 from rig.nmea import format_rmc
-from rig.pcap import PcapReader
-from rig.recording import open_recording
+from rig.recording import LvxReader, PcapReader, open_recording
 
 ROOT = Path(__file__).resolve().parents[1]
 CAPTURE = Path(__file__).resolve().parents[1].parent / "shared/data/livox_tele15_small.pcap"

@@ -12,6 +12,7 @@ interrupted run leaves nothing partial behind.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import os
 import shutil
@@ -39,8 +40,15 @@ from rig.files import TEMP_MARK, OutputFile, replace_folder, temp_path
 from rig.frames import write_frames
 from rig.geometry import invert, make_T, random_perturbation
 from rig.livox import TimestampType
-from rig.lvx import DEVICE_TYPE_TELE15, LvxDevice, LvxWriter
-from rig.pcap import LIVOX_DATA_PORT, LIVOX_IMU_SOURCE_PORT, LIVOX_POINT_SOURCE_PORT, PcapWriter
+from rig.recording import (
+    DEVICE_TYPE_TELE15,
+    LIVOX_DATA_PORT,
+    LIVOX_IMU_SOURCE_PORT,
+    LIVOX_POINT_SOURCE_PORT,
+    LvxDevice,
+    LvxWriter,
+    PcapWriter,
+)
 from rig.sim import camera as simcam
 from rig.sim import tele15, vz2000
 from rig.sim.nmea import GeoOrigin, rmc_log
@@ -274,37 +282,33 @@ def _write_lidar(root: Path, w: World, p: Preset, seed: int, formats, time_sync,
         chunk_packets=max(50, int(p.chunk_s * 1e9 / tele15.PACKET_INTERVAL_NS)),
     )
     (root / "lidar").mkdir(exist_ok=True)
-    writers: dict[str, object] = {}
     net = rng_for(seed, "network")
     total = tele15.n_packets(setup)
     counts = {"lidar_packets": 0, "imu_packets": 0, "lidar_returns": 0}
-    try:
+    # Every writer commits when the stream is complete; an exception aborts them all.
+    with contextlib.ExitStack() as files:
+        pcap: PcapWriter | None = None
+        lvx: LvxWriter | None = None
         if "pcap" in formats:
-            writers["pcap"] = PcapWriter(root / LAYOUT["lidar_pcap"])
+            pcap = files.enter_context(PcapWriter(root / LAYOUT["lidar_pcap"]))
         if "lvx" in formats:
             device = LvxDevice(broadcast_code=BROADCAST_CODE, device_type=DEVICE_TYPE_TELE15)
-            writers["lvx"] = LvxWriter(root / LAYOUT["lidar_lvx"], devices=[device])
+            lvx = files.enter_context(LvxWriter(root / LAYOUT["lidar_lvx"], devices=[device]))
         done = 0
         for chunk in tele15.stream(setup, w.caster, w.scene, w.traj, rng):
             buf, offsets, lengths, capture_ns, ports = _interleave(chunk, net)
-            if "pcap" in writers:
-                writers["pcap"].write_datagrams(
+            if pcap is not None:
+                pcap.write_datagrams(
                     buf, offsets, lengths, capture_ns, (LIDAR_IP, LIVOX_POINT_SOURCE_PORT),
                     (HOST_IP, LIVOX_DATA_PORT), src_ports=ports,
                 )  # fmt: skip
-            if "lvx" in writers:
-                writers["lvx"].write_datagrams(buf, offsets, lengths, 0)
+            if lvx is not None:
+                lvx.write_datagrams(buf, offsets, lengths, 0)
             done += len(chunk.point_rows)
             counts["lidar_packets"] += len(chunk.point_rows)
             counts["imu_packets"] += len(chunk.imu_rows)
             counts["lidar_returns"] += chunk.n_returns
             progress("lidar", done, total)
-        for wr in writers.values():
-            wr.close()
-    except BaseException:
-        for wr in writers.values():
-            wr.abort()
-        raise
     counts["lidar_points"] = counts["lidar_packets"] * tele15.POINTS_PER_PACKET
     return counts
 

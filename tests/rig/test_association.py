@@ -195,7 +195,7 @@ def _write_lvx(path, n_packets: int, t0_ns: int) -> LidarPoints:
     """A real LVX file of data-type-2 packets (96 samples, 4160 ns apart) with every 7th slot a
     no-return; returns the points as they should decode."""
     from rig import livox
-    from rig.lvx import LvxDevice, LvxWriter
+    from rig.recording import LvxDevice, LvxWriter
 
     info = livox.DATA_TYPES[2]
     n = n_packets * info.samples

@@ -1,19 +1,16 @@
-"""pcap / pcapng reading (rig.pcap.PcapReader) against files laid out byte by byte, and the
-writer (rig.pcap.PcapWriter) checked with our reader and with dpkt's Ethernet/IP/UDP parsers."""
+"""pcap / pcapng reading (rig.recording.PcapReader) against files laid out byte by byte, every
+corruption case, and bounded memory."""
 
 from __future__ import annotations
 
 import struct
 
-import dpkt
-import numpy as np
 import pytest
 
 from rig.errors import FormatError, PacketError
-from rig.pcap import PcapReader, PcapWriter, datagram_buffer
+from rig.recording import PcapReader
 from tests.conftest import (
     LINKTYPES,
-    PTP_T0,
     imu_packets,
     make_packets,
     pcap_file,
@@ -21,29 +18,10 @@ from tests.conftest import (
     pcapng_file,
     real_datagrams,
     requires_real_capture,
-    tele15_stream,
     udp_frame,
     write,
 )
-
-T0 = 1_726_588_075_123_456_789  # capture time, ns since the epoch
-
-
-def read_all(path, **kw):
-    reader = PcapReader(path, **kw)
-    payloads, stamps, sports, dports = [], [], [], []
-    for chunk in reader.datagram_chunks():
-        payloads += chunk.payloads()
-        stamps += chunk.capture_ns.tolist()
-        sports += chunk.src_port.tolist()
-        dports += chunk.dst_port.tolist()
-    return reader, payloads, stamps, sports, dports
-
-
-def livox_frames(n=5, seed=0):
-    """n point packets (and the IMU packets of their span), with capture times 1 us apart."""
-    stream = tele15_stream(n, seed=seed)
-    return stream.payloads, [T0 + 1000 * i for i in range(len(stream.payloads))]
+from tests.rig.recording.conftest import T0, livox_frames, read_all
 
 
 @pytest.mark.parametrize("byte_order", ["<", ">"])
@@ -169,9 +147,6 @@ def test_chunks_hold_about_a_block_of_datagrams(tmp_path):
     data = path.read_bytes()
     off = c.base_offset + int(c.offsets[0])
     assert data[off : off + int(c.lengths[0])] == c.payloads()[0]
-
-
-# --- corruption ----------------------------------------------------------------------------------
 
 
 def good_capture(n=5):
@@ -302,96 +277,6 @@ def test_real_capture_matches_dpkt():
     assert {len(p) for p, s in zip(got, sports) if s == 60001} == {1362}
     assert {len(p) for p, s in zip(got, sports) if s == 60003} == {42}
     assert reader.skipped == {} and reader.bad == {}
-
-
-# --- the writer ----------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("nanosecond", [True, False])
-def test_writer_frames_parse_with_dpkt(tmp_path, nanosecond):
-    payloads, stamps = livox_frames(4)
-    path = tmp_path / "w.pcap"
-    with PcapWriter(path, nanosecond=nanosecond) as w:
-        for p, t in zip(payloads, stamps):
-            w.write(p, t, src=("10.222.1.12", 60001), dst=("10.222.1.1", 56001))
-    with open(path, "rb") as f:
-        rows = list(dpkt.pcap.Reader(f))
-    assert len(rows) == len(payloads)
-    for (ts, frame), p, t in zip(rows, payloads, stamps):
-        eth = dpkt.ethernet.Ethernet(frame)
-        ip = eth.data
-        assert isinstance(ip, dpkt.ip.IP) and isinstance(ip.data, dpkt.udp.UDP)
-        assert dpkt.in_cksum(bytes(frame[14:34])) == 0  # the IPv4 header checksum is valid
-        assert (ip.src, ip.dst) == (bytes([10, 222, 1, 12]), bytes([10, 222, 1, 1]))
-        assert (ip.data.sport, ip.data.dport, bytes(ip.data.data)) == (60001, 56001, p)
-        assert ip.len == 28 + len(p) and ip.data.ulen == 8 + len(p)
-        if nanosecond:
-            assert int(ts * 10**9) == t
-        else:
-            assert round(float(ts) * 1e6) == t // 1000
-    _, got, ts, _, _ = read_all(path)
-    assert got == payloads
-    assert ts == (stamps if nanosecond else [t // 1000 * 1000 for t in stamps])
-
-
-def test_write_many_equals_write(tmp_path):
-    pk = make_packets(2, 20, seed=2)
-    stamps = pk.stamps_ns + 5
-    with PcapWriter(tmp_path / "a.pcap") as w:
-        for row, t in zip(pk.rows, stamps):
-            w.write(row.tobytes(), int(t))
-    with PcapWriter(tmp_path / "b.pcap") as w:
-        w.write_many(pk.rows, stamps)
-    with PcapWriter(tmp_path / "c.pcap") as w:
-        w.write_many(pk.payloads(), stamps)
-    a = (tmp_path / "a.pcap").read_bytes()
-    assert a == (tmp_path / "b.pcap").read_bytes() == (tmp_path / "c.pcap").read_bytes()
-
-
-def test_write_many_variable_lengths_and_per_datagram_sources(tmp_path):
-    stream = tele15_stream(30)
-    n = len(stream.payloads)
-    ports = np.where(stream.is_imu, 60003, 60001)
-    ips = np.full(n, 0x0ADE010C, np.uint32)
-    buf, offsets, lengths = datagram_buffer(stream.payloads)
-    with PcapWriter(tmp_path / "v.pcap") as w:
-        w.write_datagrams(buf, offsets, lengths, stream.stamps_ns, src_ips=ips, src_ports=ports)
-    _, got, ts, sports, _ = read_all(tmp_path / "v.pcap")
-    assert got == stream.payloads and ts == stream.stamps_ns.tolist()
-    assert sports == ports.tolist()
-    with open(tmp_path / "v.pcap", "rb") as f:
-        for _, frame in dpkt.pcap.Reader(f):
-            assert dpkt.in_cksum(bytes(frame[14:34])) == 0
-            assert dpkt.ethernet.Ethernet(frame).data.src == bytes([10, 222, 1, 12])
-
-
-def test_writer_leaves_no_file_on_error(tmp_path):
-    path = tmp_path / "x.pcap"
-    with pytest.raises(RuntimeError), PcapWriter(path) as w:
-        w.write(b"\x05" * 42, PTP_T0)
-        raise RuntimeError("boom")
-    assert list(tmp_path.iterdir()) == []
-    with pytest.raises(FormatError, match="capture times must be 0 to 2"), PcapWriter(path) as w:
-        w.write(b"abc", -1)
-    with pytest.raises(FormatError, match="expected an IPv4 address"), PcapWriter(path) as w:
-        w.write(b"abc", 0, src=("not-an-ip", 1))
-    with pytest.raises(PacketError, match="UDP payloads must be 0 to 65507"), PcapWriter(path) as w:
-        w.write(bytes(70000), 0)
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_writer_is_fast_enough_for_a_minute_of_traffic(tmp_path):
-    # 150,000 datagrams (60 s of Tele-15) in one vectorised call: a functional check that the
-    # vectorised path handles the volume; the speed itself is reported by the bench.
-    pk = make_packets(2, 1000, seed=3)
-    rows = np.tile(pk.rows, (150, 1))
-    stamps = PTP_T0 + np.arange(len(rows), dtype=np.int64) * 399_360
-    with PcapWriter(tmp_path / "big.pcap") as w:
-        w.write_many(rows, stamps)
-    assert (tmp_path / "big.pcap").stat().st_size == 24 + 150_000 * (16 + 42 + 1362)
-    chunks = list(PcapReader(tmp_path / "big.pcap").datagram_chunks())
-    assert sum(len(c) for c in chunks) == 150_000
-    assert chunks[-1].capture_ns[-1] == stamps[-1]
 
 
 def test_a_huge_snaplen_and_caplen_do_not_allocate(tmp_path):

@@ -19,9 +19,7 @@ from hypothesis import strategies as st
 
 from rig.errors import LeadError
 from rig.livox import decode_datagrams
-from rig.lvx import LvxReader
-from rig.pcap import PcapReader
-from rig.recording import open_recording, summarize
+from rig.recording import LvxReader, PcapReader, open_recording, summarize
 from tests.conftest import (
     PTP_T0,
     REAL_CAPTURE,

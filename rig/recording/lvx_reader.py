@@ -1,31 +1,22 @@
-"""LVX v1.0 / v1.1 files (Livox Viewer 0.x, SDK-1 recorder): a streaming reader and a v1.1 writer.
-
-Layout (packed, little endian; /work/shared/reference/livox.md section 2.1):
-public header 24 B ("livox_tech" + NULs, u8 version[4], u32 magic 0xAC0EA767); private header
-(v1.1: u32 frame_duration ms, u8 device_count; v1.0: u8 device_count); device_count device infos
-(v1.1: 59 B, v1.0: 58 B, no extrinsic_enable); then frames. A frame is a header (v1.1: u64
-current_offset, next_offset, frame_index = 24 B; v1.0 adds u64 packet_count = 32 B, offsets
-absolute) followed by packages: u8 device_index + the Livox UDP datagram (v1.1: any data type,
-size from its data type; v1.0: always 19 + 100 x (f32 x, y, z metres, u8 reflectivity) = 1319 B).
+"""Reading LVX v1.0 / v1.1 files (layout: `rig.recording.lvx_format`) as a stream.
 
 The reader walks the file a block of frames at a time (`batch_bytes`, ~1 MiB) with seeks and
-reads, never holding the whole file, and decodes each block with one `decode_datagrams` call.
-LVX2 (version 2.x, Livox Viewer 2, Mid-360 / HAP) is recognised and refused with a clear error.
+reads, never holding the whole file, and decodes each block with one `decode_datagrams` call
+(`decode_v10` for v1.0 packages). LVX2 (version 2.x) is recognised and refused with a clear error.
 """
 
 from __future__ import annotations
 
-import itertools
 import os
 import struct
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
 from rig.errors import FormatError, PacketError
-from rig.files import OutputFile
 from rig.livox import (
     DATA_TYPES,
     HEADER_DTYPE,
@@ -38,251 +29,26 @@ from rig.livox import (
     PacketBatch,
     TimestampType,
     decode_datagrams,
+    gather_rows,
     stamps_to_ns,
 )
-from rig.recording import frame_starts
+from rig.recording.lvx_format import (
+    DEFAULT_FRAME_DURATION_MS,
+    DEVICE_V10,
+    DEVICE_V11,
+    FRAME_V10,
+    FRAME_V11,
+    MAGIC,
+    MAX_FRAME_BYTES,
+    PACKAGE_V10_SIZE,
+    PUBLIC_HEADER,
+    SIGNATURE,
+    LvxDevice,
+    code_text,
+)
 from rig.timebase import gps_stamp_valid
 
-SIGNATURE = b"livox_tech"
-MAGIC = 0xAC0EA767
-PUBLIC_HEADER = struct.Struct("<16s4BI")
-DEVICE_V11 = struct.Struct("<16s16sBBB6f")
-DEVICE_V10 = struct.Struct("<16s16sBB6f")
-FRAME_V11 = struct.Struct("<QQQ")
-FRAME_V10 = struct.Struct("<QQQQ")
-PACKAGE_V10_SIZE = 1 + HEADER_SIZE + 100 * 13
-DEVICE_TYPE_TELE15 = 2
-DEFAULT_FRAME_DURATION_MS = 50
 BATCH_BYTES = 1 << 20  # frames read and decoded together: ~770 Tele-15 packages
-MAX_FRAME_PACKAGES = 8192  # the writer's cap on one frame, whatever the packet stamps say
-MAX_FRAME_BYTES = 64 << 20  # a larger frame is corrupt (the SDK's own reader allows 2 MiB)
-
-DEVICE_TYPES = {0: "Hub", 1: "Mid-40", 2: "Tele-15", 3: "Horizon", 6: "Mid-70", 7: "Avia"}
-
-
-@dataclass(frozen=True)
-class LvxDevice:
-    """One device info entry of an LVX file.
-
-    broadcast_code: the LiDAR's serial + suffix (<= 15 ASCII characters); hub_code: the Hub's, ""
-    without a hub. device_index: the index packages refer to (0 .. device_count - 1).
-    device_type: 1 Mid-40, 2 Tele-15, 3 Horizon, 6 Mid-70, 7 Avia (0 Hub).
-    roll, pitch, yaw: degrees; x, y, z: metres; the LiDAR's extrinsics, used when extrinsic_enable.
-    """
-
-    broadcast_code: str = ""
-    hub_code: str = ""
-    device_index: int = 0
-    device_type: int = DEVICE_TYPE_TELE15
-    extrinsic_enable: bool = False
-    roll: float = 0.0
-    pitch: float = 0.0
-    yaw: float = 0.0
-    x: float = 0.0
-    y: float = 0.0
-    z: float = 0.0
-
-    def __post_init__(self) -> None:
-        for name in ("broadcast_code", "hub_code"):
-            code = getattr(self, name)
-            if len(code) > 15 or not code.isascii() or "\0" in code:
-                raise FormatError(f"LVX {name} must be at most 15 ASCII characters, got {code!r}")
-        for name in ("device_index", "device_type"):
-            if not 0 <= int(getattr(self, name)) <= 255:
-                raise FormatError(f"LVX {name} must be 0 to 255, got {getattr(self, name)}")
-
-    def pack(self) -> bytes:
-        """The 59-byte v1.1 device info."""
-        return DEVICE_V11.pack(
-            self.broadcast_code.encode("ascii"),
-            self.hub_code.encode("ascii"),
-            int(self.device_index),
-            int(self.device_type),
-            int(bool(self.extrinsic_enable)),
-            self.roll,
-            self.pitch,
-            self.yaw,
-            self.x,
-            self.y,
-            self.z,
-        )
-
-
-def _code(raw: bytes) -> str:
-    return raw.split(b"\0", 1)[0].decode("ascii", "replace")[:15]
-
-
-# --- writing -------------------------------------------------------------------------------------
-
-
-class LvxWriter:
-    """Write Livox datagrams into an LVX v1.1 file, cut into frames of `frame_duration_ms`.
-
-    Packages go into frames by their packet header stamp (`rig.livox.stamps_to_ns`), in the order
-    given (see `rig.recording.frame_starts` for the cut). Point and IMU packets alike; each payload
-    must be a whole datagram of its data type. The file is written under a temporary name and
-    renamed on close (removed on error). Use as a context manager.
-    """
-
-    def __init__(
-        self,
-        path: str | os.PathLike,
-        devices: list[LvxDevice],
-        frame_duration_ms: int = DEFAULT_FRAME_DURATION_MS,
-    ) -> None:
-        devices = list(devices)
-        if not 1 <= len(devices) <= 255:
-            raise FormatError(f"an LVX file needs 1 to 255 devices, got {len(devices)}")
-        indices = sorted(int(d.device_index) for d in devices)
-        if indices != list(range(len(devices))):
-            raise FormatError(
-                f"LVX device indices must be 0 to {len(devices) - 1}, each once, got {indices}"
-            )
-        if not 1 <= int(frame_duration_ms) < 1 << 32:
-            raise FormatError(f"LVX frame duration must be >= 1 ms, got {frame_duration_ms}")
-        self.path = Path(path)
-        self.devices = tuple(devices)
-        self.frame_duration_ms = int(frame_duration_ms)
-        self._duration_ns = self.frame_duration_ms * 1_000_000
-        self._out = OutputFile(self.path)
-        header = PUBLIC_HEADER.pack(SIGNATURE, 1, 1, 0, 0, MAGIC)
-        header += struct.pack("<IB", self.frame_duration_ms, len(devices))
-        header += b"".join(d.pack() for d in sorted(devices, key=lambda d: d.device_index))
-        self._out.file.write(header)
-        self._position = len(header)
-        self.frames = 0
-        self.count = 0
-        self._frame_parts: list[bytes] = []
-        self._frame_size = 0
-        self._state: list = [None, 0]
-
-    def __enter__(self) -> LvxWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-
-    def close(self) -> None:
-        """Write the open frame and rename the temporary file to `path`."""
-        if self._out.done:
-            return
-        try:
-            self._flush()
-        except BaseException:
-            self._out.discard()
-            raise
-        self._out.commit()
-
-    def abort(self) -> None:
-        self._out.discard()
-
-    def write(self, payload: bytes, device_index: int = 0) -> None:
-        """Append one datagram (point or IMU) of device `device_index`."""
-        payload = bytes(payload)
-        self.write_datagrams(payload, np.array([0]), np.array([len(payload)]), device_index)
-
-    def write_many(self, rows_or_list: np.ndarray | Sequence[bytes], device_index: int = 0) -> None:
-        """Append datagrams: an (n, size) uint8 array or a sequence of bytes, in order."""
-        from rig.pcap import datagram_buffer
-
-        buf, offsets, lengths = datagram_buffer(rows_or_list)
-        self.write_datagrams(buf, offsets, lengths, device_index)
-
-    def write_datagrams(
-        self,
-        buf: bytes | np.ndarray,
-        offsets: np.ndarray,
-        lengths: np.ndarray,
-        device_index: int | np.ndarray = 0,
-    ) -> None:
-        """Append `buf[offsets[i] : offsets[i] + lengths[i]]` (vectorised core).
-
-        device_index: one index for all, or (n,) per datagram.
-        """
-        raw = np.frombuffer(buf, np.uint8) if not isinstance(buf, np.ndarray) else buf.reshape(-1)
-        raw = raw.view(np.uint8)
-        offsets = np.asarray(offsets, np.int64).reshape(-1)
-        lengths = np.asarray(lengths, np.int64).reshape(-1)
-        n = len(offsets)
-        if not n:
-            return
-        if len(lengths) != n:
-            raise PacketError(f"expected one length per datagram, got {n} and {len(lengths)}")
-        devices = np.broadcast_to(np.asarray(device_index, np.int64), (n,))
-        if devices.min() < 0 or devices.max() >= len(self.devices):
-            raise FormatError(
-                f"LVX device index must be 0 to {len(self.devices) - 1}, got {int(devices.max())}"
-            )
-        if offsets.min() < 0 or int((offsets + lengths).max()) > raw.size:
-            raise PacketError(f"datagram extends past the end of its {raw.size}-byte buffer")
-        short = np.flatnonzero(lengths < HEADER_SIZE)
-        if len(short):
-            k = int(short[0])
-            raise PacketError(
-                f"datagram {k} of {int(lengths[k])} bytes is shorter than the 18-byte Livox header"
-            )
-        from rig.livox import gather_rows
-
-        hdr = gather_rows(raw, offsets, HEADER_SIZE).view(HEADER_DTYPE).reshape(-1)
-        expected = PAYLOAD_SIZE_BY_TYPE[hdr["data_type"]]
-        wrong = np.flatnonzero(expected != lengths)
-        if len(wrong):
-            k = int(wrong[0])
-            dt = int(hdr["data_type"][k])
-            if expected[k] == 0:
-                raise PacketError(f"datagram {k} has unknown Livox data type {dt}, expected 0 to 8")
-            raise PacketError(
-                f"Livox data type {dt} needs a {int(expected[k])}-byte datagram, "
-                f"datagram {k} has {int(lengths[k])} bytes"
-            )
-        stamps = stamps_to_ns(hdr["timestamp"], hdr["timestamp_type"])
-        starts = frame_starts(stamps, self._duration_ns, self._state, MAX_FRAME_PACKAGES)
-        opens = set(starts.tolist())
-        for lo, hi in itertools.pairwise(sorted({0, n, *opens})):
-            if lo in opens:
-                self._flush()
-            part = _packages(raw, offsets[lo:hi], lengths[lo:hi], devices[lo:hi])
-            self._frame_parts.append(part)
-            self._frame_size += len(part)
-        self.count += n
-
-    def _flush(self) -> None:
-        if not self._frame_parts:
-            return
-        cur = self._position
-        nxt = cur + FRAME_V11.size + self._frame_size
-        self._out.file.write(FRAME_V11.pack(cur, nxt, self.frames))
-        for part in self._frame_parts:
-            self._out.file.write(part)
-        self._position = nxt
-        self.frames += 1
-        self._frame_parts, self._frame_size = [], 0
-
-
-def _packages(raw: np.ndarray, offsets: np.ndarray, lengths: np.ndarray, devices) -> bytes:
-    """device_index byte + datagram, for each datagram, as one bytes object."""
-    from rig.livox import gather_rows
-    from rig.pcap import scatter_rows
-
-    n = len(offsets)
-    sizes = lengths + 1
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    out = np.empty(int(sizes.sum()), np.uint8)
-    out[starts] = devices
-    if (lengths == lengths[0]).all():
-        rows = out.reshape(n, int(sizes[0]))
-        rows[:, 1:] = gather_rows(raw, offsets, int(lengths[0]))
-    else:
-        for size in np.unique(lengths).tolist():
-            sel = np.flatnonzero(lengths == size)
-            scatter_rows(out, starts[sel] + 1, gather_rows(raw, offsets[sel], size))
-    return out.tobytes()
-
-
-# --- reading -------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -340,8 +106,9 @@ class LvxReader:
     violation (header, device infos, frame offsets and indices, package device index, data type and
     size) and PacketError on a bad Livox packet; otherwise skip the bad package / frame, count it in
     `bad` (reset at each pass; the header's counts are kept) and go on: after a garbled frame
-    header the reader looks for the next plausible one ("resync"), a truncated tail ends the pass. point_interval_ns: time between samples;
-    None takes the data type's default. batch_bytes: file bytes read and decoded at once.
+    header the reader looks for the next plausible one ("resync"), a truncated tail ends the
+    pass. point_interval_ns: time between samples; None takes the data type's default.
+    batch_bytes: file bytes read and decoded at once.
     """
 
     def __init__(
@@ -358,6 +125,7 @@ class LvxReader:
         self.batch_bytes = max(int(batch_bytes), 1)  # 1: frame by frame
         self.format = "lvx"
         self.bad: dict[str, int] = {}
+        self.skipped: dict[str, int] = {}  # an LVX file holds Livox data only: nothing to skip
         self.file_size = self.path.stat().st_size
         with open(self.path, "rb") as f:
             self._read_header(f)
@@ -371,7 +139,7 @@ class LvxReader:
             raise FormatError(message, offset)
         self._count(reason)
 
-    def _read_header(self, f) -> None:
+    def _read_header(self, f: BinaryIO) -> None:
         head = f.read(PUBLIC_HEADER.size)
         if len(head) < PUBLIC_HEADER.size:
             raise FormatError(
@@ -433,7 +201,7 @@ class LvxReader:
                     offset + 32,
                 )
             devices.append(
-                LvxDevice(_code(code), _code(hub), int(index), int(dtype), bool(ext), *pose)
+                LvxDevice(code_text(code), code_text(hub), int(index), int(dtype), bool(ext), *pose)
             )
             offset += device_struct.size
         self.devices = tuple(devices)
@@ -513,7 +281,8 @@ class LvxReader:
                     )
                 pos = resume if resume is not None else pos + i
 
-    def _frame_problem(self, at, cur, nxt):
+    def _frame_problem(self, at: int, cur: int, nxt: int) -> tuple[str, str, int] | None:
+        """(reason, message, offset) when a frame header's offsets are impossible."""
         fh = self._frame_struct.size
         if cur != at:
             return (
@@ -538,7 +307,7 @@ class LvxReader:
             )
         return None
 
-    def _resync(self, f, start: int) -> int:
+    def _resync(self, f: BinaryIO, start: int) -> int:
         """Lenient mode: the next byte offset q >= start holding a plausible frame header
         (current_offset == q, a next_offset after its header), or the file size if none."""
         fh = self._frame_struct.size
@@ -561,7 +330,15 @@ class LvxReader:
             q += len(data) - 15
         return self.file_size
 
-    def _walk_packages(self, data, start, end, pos, offsets, lengths) -> None:
+    def _walk_packages(
+        self,
+        data: bytes,
+        start: int,
+        end: int,
+        pos: int,
+        offsets: list[np.ndarray],
+        lengths: list[np.ndarray],
+    ) -> None:
         """Append the datagram offsets and lengths (arrays) of the packages in data[start:end].
 
         Only the chain of package sizes is followed in Python; the checks are vectorised."""
@@ -615,7 +392,7 @@ class LvxReader:
 
     # -- decoding
 
-    def decode_block(self, block: PackageBlock, sel=None) -> PacketBatch:
+    def decode_block(self, block: PackageBlock, sel: slice | None = None) -> PacketBatch:
         """Decode the packages of a block (or `sel` of them) with one decoder call."""
         offsets = block.offsets if sel is None else block.offsets[sel]
         lengths = block.lengths if sel is None else block.lengths[sel]
@@ -650,7 +427,7 @@ class LvxReader:
         for block in self.blocks():
             for index, at, lo, hi in block.frames:
                 batch = self.decode_block(block, slice(lo, hi))
-                nxt = fh.unpack_from(block.buf, at - block.base_offset)[1]
+                nxt = fh.unpack_from(block.buf.data, at - block.base_offset)[1]
                 yield LvxFrame(
                     index, at, int(nxt), self.devices, batch, _good_devices(block, lo, hi, batch)
                 )
@@ -692,8 +469,6 @@ def decode_v10(
     Checked like datagrams: protocol version 5, a point data type, a valid timestamp type. Points
     with (0, 0, 0) or a non-finite coordinate are flagged invalid. tag and return_index are 0.
     """
-    from rig.livox import gather_rows
-
     raw = np.asarray(buf).reshape(-1).view(np.uint8)
     offsets = np.asarray(offsets, np.int64)
     size = V10_PACKET.itemsize
