@@ -8,9 +8,18 @@ imports happen inside the commands so that `--help` is instant.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rich.console import Console
+    from rich.live import Live
+
+    from rig.live.control import DiscoveredLidar
+    from rig.live.record import RecordStatus
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
@@ -130,29 +139,16 @@ def _record_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _record_local_ip(lidar_ip: str, port: int) -> str:
-    """The host address the OS routes to the LiDAR from (a UDP connect sends nothing)."""
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.connect((lidar_ip, port))
-        return s.getsockname()[0]
-
-
 def _record(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from rich.console import Console
-    from rich.live import Live
 
-    from rig.control import LidarControl
-    from rig.errors import ControlError, FormatError, RigError
-    from rig.gnss import GnssTimeSync
-    from rig.receiver import UdpReceiver, write_batch_lvx, write_batch_pcap
+    from rig.errors import RigError
+    from rig.live.record import RecordOptions, check_output, record
 
     out = Path(args.out)
-    if out.suffix.lower() not in (".lvx", ".pcap"):
-        raise FormatError(f"output must end in .lvx or .pcap, got {out.name!r}")
+    check_output(out)
     if not args.no_control and not (args.lidar_ip or args.discover):
         raise RigError("give --lidar-ip or --discover (or --no-control to only listen)")
     if args.gnss and args.no_control:
@@ -160,106 +156,63 @@ def _record(args: argparse.Namespace) -> int:
     for name in ("duration", "packets"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise RigError(f"--{name} must be > 0, got {getattr(args, name)}")
-    err = Console(stderr=True)
-    control = sync = None
-    code, lidar_ip, lidar_port, host_ip = args.broadcast_code, args.lidar_ip, args.lidar_port, None
-    interrupted = False
-    with UdpReceiver(args.host_ip or "0.0.0.0", args.data_port) as rx:
-        try:
-            if not args.no_control:
-                control = LidarControl(
-                    lidar_port=args.lidar_port,
-                    broadcast_port=args.broadcast_port,
-                    timeout_s=args.timeout,
-                )
-                if args.discover:
-                    found = control.discover(args.discover_timeout)
-                    lidar_ip, lidar_port, code = found.ip, found.port, found.info.broadcast_code
-                    err.print(f"found LiDAR {code or '(no code)'} at {lidar_ip}:{lidar_port}")
-                host_ip = args.host_ip or _record_local_ip(lidar_ip, lidar_port)
-                control.connect(
-                    lidar_ip, host_ip, rx.port, args.cmd_port, rx.port, lidar_port=lidar_port
-                )
-            if args.gnss:
-                sync = GnssTimeSync.open(args.gnss, args.baud, control=control)
-            dst = (host_ip or (args.host_ip or "0.0.0.0"), rx.port)
-            if out.suffix.lower() == ".pcap":
-                from rig.recording import PcapWriter
-
-                writer = PcapWriter(out)
-                sink = lambda batch: write_batch_pcap(writer, batch, dst)  # noqa: E731
-            else:
-                from rig.recording import LvxDevice, LvxWriter
-
-                writer = LvxWriter(out, [LvxDevice(broadcast_code=code, device_type=2)], 50)
-                sink = lambda batch: write_batch_lvx(writer, batch)  # noqa: E731
-            with writer:
-                rx.start(duration_s=args.duration, max_packets=args.packets)
-                if control is not None:
-                    control.start_sampling()
-                if sync is not None:
-                    sync.start()
-                ctrl_c = _RecordCtrlC(rx.stop)
-                try:
-                    with Live(console=err, refresh_per_second=4, transient=True) as live:
-                        for batch in rx.batches():
-                            sink(batch)
-                            live.update(_record_status(rx.stats(), control, sync))
-                finally:
-                    interrupted = ctrl_c.restore()
-                stats = rx.stats()
-                if stats.packets == 0:
-                    writer.abort()
-                    raise RigError(
-                        f"no Livox packets arrived on {rx.address[0]}:{rx.port} "
-                        f"in {stats.elapsed_s:.1f} s; nothing written"
-                    )
-        finally:
-            if sync is not None:
-                sync.stop()
-            if control is not None:
-                try:
-                    if control.connected:
-                        control.stop_sampling()
-                except ControlError as e:
-                    err.print(f"lead-record: warning: {e}")
-                control.close()
-    print(f"recorded {out} ({writer.count} packets){' - interrupted' if interrupted else ''}")
-    print(_record_status(stats, control, sync, final=True))
+    options = RecordOptions(
+        lidar_ip=args.lidar_ip,
+        discover=args.discover,
+        host_ip=args.host_ip,
+        data_port=args.data_port,
+        cmd_port=args.cmd_port,
+        lidar_port=args.lidar_port,
+        broadcast_port=args.broadcast_port,
+        discover_timeout_s=args.discover_timeout,
+        timeout_s=args.timeout,
+        broadcast_code=args.broadcast_code,
+        duration_s=args.duration,
+        max_packets=args.packets,
+        gnss_url=args.gnss,
+        gnss_baud=args.baud,
+        control=not args.no_control,
+    )
+    result = record(out, options, _RecordDisplay(Console(stderr=True)))
+    interrupted = " - interrupted" if result.interrupted else ""
+    print(f"recorded {out} ({result.packets} packets){interrupted}")
+    print(_record_status(result.status, final=True))
     return 0
 
 
-class _RecordCtrlC:
-    """The first Ctrl-C calls `stop` (the recording ends after writing what was received, never in
-    the middle of a write); a second one interrupts as usual. `restore()` says whether it fired."""
+class _RecordDisplay:
+    """lead-record's `rig.live.record.RecordMonitor`: the LiDAR found and warnings on stderr, the
+    counts in a rich live line while recording."""
 
-    def __init__(self, stop: Callable[[], None]) -> None:
-        import signal
-        import threading
+    def __init__(self, console: Console) -> None:
+        self.console = console
+        self._live: Live | None = None
 
-        self.fired = False
-        self._stop = stop
-        self._previous = None
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+    def found(self, lidar: DiscoveredLidar) -> None:
+        code = lidar.info.broadcast_code or "(no code)"
+        self.console.print(f"found LiDAR {code} at {lidar.ip}:{lidar.port}")
 
-    def _handle(self, signum, frame) -> None:
-        import signal
+    @contextlib.contextmanager
+    def recording(self) -> Iterator[None]:
+        from rich.live import Live
 
-        self.fired = True
-        signal.signal(signal.SIGINT, self._previous)
-        self._stop()
+        with Live(console=self.console, refresh_per_second=4, transient=True) as live:
+            self._live = live
+            try:
+                yield
+            finally:
+                self._live = None
 
-    def restore(self) -> bool:
-        import signal
+    def status(self, status: RecordStatus) -> None:
+        if self._live is not None:
+            self._live.update(_record_status(status))
 
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
-        return self.fired
+    def warning(self, message: str) -> None:
+        self.console.print(f"lead-record: warning: {message}")
 
 
-def _record_status(stats, control, sync, *, final: bool = False) -> str:
+def _record_status(status: RecordStatus, *, final: bool = False) -> str:
+    stats = status.stats
     rate = stats.points / stats.elapsed_s if stats.elapsed_s > 0 else 0.0
     parts = [
         f"packets {stats.packets}",
@@ -270,10 +223,11 @@ def _record_status(stats, control, sync, *, final: bool = False) -> str:
         f"time jumps {stats.time_jumps}",
         f"duration {stats.elapsed_s:.1f} s",
     ]
-    if control is not None and control.heartbeats_missed:
-        parts.append(f"heartbeats missed {control.heartbeats_missed}")
-    if sync is not None:
-        parts.append(f"set-UTC {sync.synced} (RMC {sync.rmc}, void {sync.void}, bad {sync.bad})")
+    if status.heartbeats_missed:
+        parts.append(f"heartbeats missed {status.heartbeats_missed}")
+    gnss = status.gnss
+    if gnss is not None:
+        parts.append(f"set-UTC {gnss.synced} (RMC {gnss.rmc}, void {gnss.void}, bad {gnss.bad})")
     return "  ".join(parts)
 
 

@@ -7,7 +7,7 @@ Run by hand from the repository root:
 
 A sender process paces 1362-byte type-2 point datagrams with increasing stamps (one Tele-15
 packet spacing, 399,360 ns, apart) to 127.0.0.1; every --bad-every-th datagram is a truncated
-(malformed) one instead. The receiver (`rig.receiver.UdpReceiver`, its own thread) counts what it
+(malformed) one instead. The receiver (`rig.live.UdpReceiver`, its own thread) counts what it
 got and, unless --no-decode, the consumer decodes every batch with `rig.livox.decode_datagrams`
 as a live viewer would. The receiver's counts must equal the sender's: received = sent good
 packets, malformed = sent bad ones, gaps = 0 (a kernel drop shows as a gap in the stamps).
@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from rig import livox  # noqa: E402
 from rig.errors import PacketError  # noqa: E402
-from rig.receiver import UdpReceiver  # noqa: E402
+from rig.live import UdpReceiver  # noqa: E402
 
 SPACING_NS = 96 * livox.POINT_INTERVAL_NS_EXTENDED
 CHUNK = 2500  # datagrams prepared at once by the sender

@@ -20,6 +20,7 @@ import numpy as np
 from rig.errors import PacketError
 from rig.timebase import gps_stamp_to_ns, gps_stamp_valid
 
+DEVICE_TYPE_TELE15 = 2  # the Tele-15's SDK-1 device type (discovery broadcasts, LVX device infos)
 HEADER_SIZE = 18
 PROTOCOL_VERSION = 5
 

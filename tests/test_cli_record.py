@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import cli
-from rig.fake_lidar import FakeTele15, ReplayPackets
+from rig.live import FakeTele15, ReplayPackets
 from rig.livox import TimestampType, cartesian_samples, encode_packets, imu_samples
 from rig.nmea import format_rmc
 from rig.recording import LvxReader, PcapReader, open_recording

@@ -16,7 +16,7 @@ import struct
 from dataclasses import dataclass
 
 from rig.errors import FormatError
-from rig.livox import HEADER_SIZE
+from rig.livox import DEVICE_TYPE_TELE15, HEADER_SIZE
 
 SIGNATURE = b"livox_tech"
 MAGIC = 0xAC0EA767
@@ -26,7 +26,6 @@ DEVICE_V10 = struct.Struct("<16s16sBB6f")
 FRAME_V11 = struct.Struct("<QQQ")
 FRAME_V10 = struct.Struct("<QQQQ")
 PACKAGE_V10_SIZE = 1 + HEADER_SIZE + 100 * 13
-DEVICE_TYPE_TELE15 = 2
 DEFAULT_FRAME_DURATION_MS = 50
 MAX_FRAME_BYTES = 64 << 20  # a larger frame is corrupt (the SDK's own reader allows 2 MiB)
 

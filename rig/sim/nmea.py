@@ -1,5 +1,5 @@
 """The GNSS receiver's log: one $GPRMC sentence per UTC second along the drive, written through
-`rig.gnss.format_rmc`, with the receiver's metre-level position noise.
+`rig.nmea.format_rmc`, with the receiver's metre-level position noise.
 
 The street is placed on the globe at a seed-dependent origin and heading; world x points along
 `heading_deg` (clockwise from north), world y to its left.

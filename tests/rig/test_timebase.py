@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rig import timebase
-from rig.errors import PacketError
+from rig.errors import PacketError, SyncError
 
 
 def _stamp(year: int, month: int, day: int, hour: int = 0, us: int = 0) -> int:
@@ -52,3 +52,10 @@ def test_las_gps_time_uses_the_leap_second_in_force(utc, leap):
 def test_days_in_month():
     assert [timebase.days_in_month(2023, m) for m in (1, 2, 4)] == [31, 28, 30]
     assert timebase.days_in_month(2024, 2) == 29
+
+
+def test_utc_time_rejects_impossible_times():
+    with pytest.raises(SyncError, match="time of day must be"):
+        timebase.UtcTime(2024, 1, 1, 24, 0, 0)
+    with pytest.raises(SyncError, match="year must be 2000 to 2255, got 1999"):
+        timebase.UtcTime(1999, 1, 1, 0, 0, 0)

@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.control import (
-    DEVICE_TYPE_TELE15,
+from rig.errors import ControlError, FormatError
+from rig.live.protocol import (
     DISCONNECT,
     HANDSHAKE,
     HEARTBEAT,
@@ -52,8 +52,8 @@ from rig.control import (
     generic_ack_frame,
     heartbeat_ack_frame,
 )
-from rig.errors import ControlError, FormatError
 from rig.livox import (
+    DEVICE_TYPE_TELE15,
     HEADER_DTYPE,
     HEADER_SIZE,
     LidarStatus,
@@ -230,7 +230,7 @@ class FakeTele15:
     def __enter__(self) -> FakeTele15:
         return self.start()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
     @property

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from rig.live.receiver import BAD_REASONS, UdpReceiver, source_runs
 from rig.livox import (
     TimestampType,
     cartesian_samples,
@@ -15,7 +16,6 @@ from rig.livox import (
     encode_packets,
     imu_samples,
 )
-from rig.receiver import BAD_REASONS, UdpReceiver, source_runs
 from rig.timebase import ns_to_gps_stamp
 
 SPACING = 96 * 4_160  # type-2 packet spacing, ns

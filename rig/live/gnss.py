@@ -13,13 +13,22 @@ from __future__ import annotations
 import contextlib
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol, Self
 
-from rig.control import LidarControl, SetUtcRequest
 from rig.errors import ControlError, SyncError
+from rig.live.control import LidarControl
+from rig.live.protocol import SetUtcRequest
 from rig.nmea import MAX_LINE, RMC_TALKERS, parse_rmc
 from rig.timebase import UtcTime
 
-__all__ = ["GnssTimeSync", "open_serial", "rmc_set_utc_request"]
+
+class SerialPort(Protocol):
+    """What the sync reads from: a pyserial port (or anything with these two methods)."""
+
+    def readline(self, size: int = -1, /) -> bytes: ...
+
+    def close(self) -> None: ...
 
 
 def rmc_set_utc_request(line: str) -> SetUtcRequest:
@@ -30,7 +39,7 @@ def rmc_set_utc_request(line: str) -> SetUtcRequest:
     return SetUtcRequest.of(fix.utc)
 
 
-def open_serial(url: str = "/dev/ttyUSB0", baud: int = 9600, *, timeout_s: float = 0.2):
+def open_serial(url: str = "/dev/ttyUSB0", baud: int = 9600, *, timeout_s: float = 0.2) -> Any:
     """A pyserial port at `baud` 8N1 (the Livox sample's settings); `url` may be any pyserial URL,
     e.g. 'loop://' in tests. SyncError if it cannot be opened."""
     import serial
@@ -48,33 +57,43 @@ def open_serial(url: str = "/dev/ttyUSB0", baud: int = 9600, *, timeout_s: float
         raise SyncError(f"cannot open the GNSS serial port {url!r}: {err}") from err
 
 
+@dataclass
+class SyncCounts:
+    """What the sync has read: lines, RMC sentences among them, void fixes (no time), bad lines
+    (checksum, malformed, garbage), other sentences; set-UTC commands sent (`synced`) and not
+    acknowledged (`sync_failures`)."""
+
+    lines: int = 0
+    rmc: int = 0
+    void: int = 0
+    bad: int = 0
+    other: int = 0
+    synced: int = 0
+    sync_failures: int = 0
+
+
 class GnssTimeSync:
     """Read NMEA lines from a serial port and send one set-UTC per valid RMC sentence.
 
-    on_time: called with each valid RMC's `UtcTime`; by default `control.set_utc`. Counts lines,
-    RMC sentences, void fixes, bad lines (checksum, malformed, garbage) and other sentences, and
-    keeps going on all of them; a set-UTC the LiDAR does not acknowledge counts in `sync_failures`.
-    Use `feed_line` directly, or `start()` a reading thread (`stop()`, or a context manager).
+    on_time: called with each valid RMC's `UtcTime`; by default `control.set_utc`. Keeps going on
+    every bad line and refused command, and counts them (`counts`). Use `feed_line` directly, or
+    `start()` a reading thread (`stop()`, or a context manager).
     """
 
     def __init__(
         self,
-        port,
+        port: SerialPort | None,
         *,
         control: LidarControl | None = None,
         on_time: Callable[[UtcTime], None] | None = None,
     ) -> None:
-        if on_time is None and control is None:
-            raise SyncError("GnssTimeSync needs a LidarControl or an on_time callback")
+        if on_time is None:
+            if control is None:
+                raise SyncError("GnssTimeSync needs a LidarControl or an on_time callback")
+            on_time = control.set_utc
         self._port = port
-        self._on_time = on_time if on_time is not None else control.set_utc
-        self.lines = 0
-        self.rmc = 0
-        self.void = 0
-        self.bad = 0
-        self.other = 0
-        self.synced = 0
-        self.sync_failures = 0
+        self._on_time = on_time
+        self.counts = SyncCounts()
         self.last_utc: UtcTime | None = None
         self.last_error: str | None = None
         self._partial = b""
@@ -91,49 +110,52 @@ class GnssTimeSync:
     ) -> GnssTimeSync:
         return GnssTimeSync(open_serial(url, baud), control=control, on_time=on_time)
 
-    def __enter__(self) -> GnssTimeSync:
+    def __enter__(self) -> Self:
         self.start()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
     def feed_line(self, raw: bytes | str) -> UtcTime | None:
         """Handle one line; returns the time sent when it was a valid RMC sentence."""
-        self.lines += 1
+        counts = self.counts
+        counts.lines += 1
         text = raw.decode("ascii", "replace") if isinstance(raw, bytes) else raw
         start = text.rfind("$")  # garbage before the sentence (line noise at start-up)
         if start < 0:
             if text.strip():
-                self.bad += 1
+                counts.bad += 1
             return None
         text = text[start:].strip()
         address = text[1:6]
         if address[2:5] != "RMC" or address[:2] not in RMC_TALKERS:
-            self.other += 1
+            counts.other += 1
             return None
         try:
             fix = parse_rmc(text)
         except SyncError as err:
-            self.bad += 1
+            counts.bad += 1
             self.last_error = str(err)
             return None
-        self.rmc += 1
+        counts.rmc += 1
         if not fix.valid:
-            self.void += 1
+            counts.void += 1
             return None
         try:
             self._on_time(fix.utc)
         except ControlError as err:
-            self.sync_failures += 1
+            counts.sync_failures += 1
             self.last_error = str(err)
             return None
-        self.synced += 1
+        counts.synced += 1
         self.last_utc = fix.utc
         return fix.utc
 
     def poll(self) -> UtcTime | None:
         """Read and handle one line (waits up to the port's timeout)."""
+        if self._port is None:
+            raise SyncError("this GnssTimeSync has no serial port to read; use feed_line")
         chunk = self._port.readline(MAX_LINE)
         if not chunk:
             return None
@@ -157,8 +179,9 @@ class GnssTimeSync:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
-        with contextlib.suppress(OSError):
-            self._port.close()
+        if self._port is not None:
+            with contextlib.suppress(OSError):
+                self._port.close()
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -166,5 +189,5 @@ class GnssTimeSync:
                 self.poll()
             except OSError as err:  # a vanished serial port must not kill the recording
                 self.last_error = f"reading the GNSS port failed: {err}"
-                self.bad += 1
+                self.counts.bad += 1
                 self._stop.wait(0.5)

@@ -1,4 +1,4 @@
-"""The Livox SDK-1 control protocol: frames, command records and a host-side client.
+"""The Livox SDK-1 control protocol on the wire: frames, CRCs, command bodies and frame builders.
 
 A control frame is, little-endian throughout:
 
@@ -10,30 +10,28 @@ command, 1 for its acknowledgement (same seq, cmd_set and cmd_id) and 2 for an u
 such as the LiDAR's discovery broadcast.
 
 The host finds a LiDAR by its broadcasts to UDP port 55000, sends commands to the LiDAR's port
-65000 from its own command port, and keeps the link alive with a heartbeat at 1 Hz. Every port is a
-parameter so that tests run against a fake sensor on ephemeral loopback ports.
+65000 from its own command port, and keeps the link alive with a heartbeat at 1 Hz
+(`rig.live.control.LidarControl`).
 """
 
 from __future__ import annotations
 
 import calendar
-import contextlib
 import socket
 import struct
-import threading
-import time
 import zlib
 from dataclasses import dataclass
 from enum import IntEnum
 
 from rig.errors import ControlError, SyncError
+from rig.livox import DEVICE_TYPE_TELE15
 from rig.timebase import UtcTime
 
 SOF = 0xAA
-PROTOCOL_VERSION = 1
+CONTROL_VERSION = 1  # the version byte of every control frame
 PREAMBLE_SIZE = 7  # the bytes CRC16 covers
-HEADER_SIZE = 9  # preamble + CRC16
-MIN_FRAME_SIZE = HEADER_SIZE + 2 + 4  # cmd_set, cmd_id, CRC32
+FRAME_HEADER_SIZE = 9  # preamble + CRC16
+MIN_FRAME_SIZE = FRAME_HEADER_SIZE + 2 + 4  # cmd_set, cmd_id, CRC32
 MAX_FRAME_SIZE = 1400
 CRC16_SEED = 0x4C49
 CRC32_SEED = 0x564F580A
@@ -45,7 +43,6 @@ BROADCAST_PORT = 55000
 HOST_CMD_PORT = 55501
 HOST_DATA_PORT = 56001
 
-DEVICE_TYPE_TELE15 = 2
 BROADCAST_CODE_SIZE = 16
 
 _PREAMBLE = struct.Struct("<BBHBH")
@@ -127,7 +124,7 @@ def crc32(data: bytes, seed: int = CRC32_SEED) -> int:
 
 
 @dataclass(frozen=True)
-class Frame:
+class ControlFrame:
     """One control frame. data: the command body after cmd_set and cmd_id."""
 
     cmd_type: CmdType
@@ -144,7 +141,7 @@ class Frame:
             )
         if not 0 <= self.seq <= 0xFFFF:
             raise ControlError(f"sequence number must be 0 to 65535, got {self.seq}")
-        pre = _PREAMBLE.pack(SOF, PROTOCOL_VERSION, length, int(self.cmd_type), self.seq)
+        pre = _PREAMBLE.pack(SOF, CONTROL_VERSION, length, int(self.cmd_type), self.seq)
         body = pre + _CRC16_STRUCT.pack(crc16(pre)) + bytes((self.cmd_set, self.cmd_id)) + self.data
         return body + _CRC32_STRUCT.pack(crc32(body))
 
@@ -153,17 +150,17 @@ class Frame:
         return (self.cmd_set, self.cmd_id)
 
 
-def decode_frame(buf: bytes) -> Frame:
+def decode_frame(buf: bytes) -> ControlFrame:
     """Parse one control frame (one UDP datagram); ControlError if it is malformed."""
     buf = bytes(buf)
-    if len(buf) < HEADER_SIZE:
+    if len(buf) < FRAME_HEADER_SIZE:
         raise ControlError(
             f"truncated control frame: {len(buf)} bytes, expected at least {MIN_FRAME_SIZE}"
         )
     sof, version, length, cmd_type, seq = _PREAMBLE.unpack_from(buf)
     if sof != SOF:
         raise ControlError(f"expected start of frame 0xAA, found 0x{sof:02X} (at byte 0)")
-    if version != PROTOCOL_VERSION:
+    if version != CONTROL_VERSION:
         raise ControlError(f"expected control protocol version 1, found {version} (at byte 1)")
     (crc_found,) = _CRC16_STRUCT.unpack_from(buf, PREAMBLE_SIZE)
     crc_want = crc16(buf[:PREAMBLE_SIZE])
@@ -196,7 +193,7 @@ def decode_frame(buf: bytes) -> Frame:
             f"frame CRC32 mismatch: frame says 0x{crc_found:08X}, computed 0x{crc_want:08X} "
             f"(at byte {length - 4})"
         )
-    return Frame(CmdType(cmd_type), seq, buf[9], buf[10], buf[11 : length - 4])
+    return ControlFrame(CmdType(cmd_type), seq, buf[9], buf[10], buf[11 : length - 4])
 
 
 # --- command bodies ------------------------------------------------------------------------------
@@ -393,32 +390,32 @@ def command_name(command: tuple[int, int]) -> str:
 
 
 def broadcast_frame(info: BroadcastInfo, seq: int = 0) -> bytes:
-    return Frame(CmdType.MSG, seq, *BROADCAST, info.pack()).encode()
+    return ControlFrame(CmdType.MSG, seq, *BROADCAST, info.pack()).encode()
 
 
 def handshake_frame(request: HandshakeRequest, seq: int) -> bytes:
-    return Frame(CmdType.CMD, seq, *HANDSHAKE, request.pack()).encode()
+    return ControlFrame(CmdType.CMD, seq, *HANDSHAKE, request.pack()).encode()
 
 
 def heartbeat_frame(seq: int) -> bytes:
-    return Frame(CmdType.CMD, seq, *HEARTBEAT).encode()
+    return ControlFrame(CmdType.CMD, seq, *HEARTBEAT).encode()
 
 
 def sampling_frame(start: bool, seq: int) -> bytes:
-    return Frame(CmdType.CMD, seq, *SAMPLING, SamplingRequest(start).pack()).encode()
+    return ControlFrame(CmdType.CMD, seq, *SAMPLING, SamplingRequest(start).pack()).encode()
 
 
 def set_utc_frame(request: SetUtcRequest, seq: int) -> bytes:
-    return Frame(CmdType.CMD, seq, *SET_UTC, request.pack()).encode()
+    return ControlFrame(CmdType.CMD, seq, *SET_UTC, request.pack()).encode()
 
 
 def disconnect_frame(seq: int) -> bytes:
-    return Frame(CmdType.CMD, seq, *DISCONNECT).encode()
+    return ControlFrame(CmdType.CMD, seq, *DISCONNECT).encode()
 
 
 def ack_frame(command: tuple[int, int], seq: int, body: bytes) -> bytes:
     """The acknowledgement of `command` with sequence number `seq`."""
-    return Frame(CmdType.ACK, seq, command[0], command[1], body).encode()
+    return ControlFrame(CmdType.ACK, seq, command[0], command[1], body).encode()
 
 
 def heartbeat_ack_frame(ack: HeartbeatAck, seq: int) -> bytes:
@@ -427,282 +424,3 @@ def heartbeat_ack_frame(ack: HeartbeatAck, seq: int) -> bytes:
 
 def generic_ack_frame(command: tuple[int, int], seq: int, ret_code: int = RET_SUCCESS) -> bytes:
     return ack_frame(command, seq, GenericAck(ret_code).pack())
-
-
-# --- the host-side client ------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DiscoveredLidar:
-    """A LiDAR seen broadcasting: its address (ip, command port) and broadcast body."""
-
-    ip: str
-    port: int
-    info: BroadcastInfo
-
-
-def discover(
-    timeout_s: float = 3.0, *, bind_ip: str = "0.0.0.0", port: int = BROADCAST_PORT
-) -> DiscoveredLidar:
-    """Listen for the first LiDAR broadcast on UDP `port`; ControlError if none within timeout.
-
-    Datagrams that are not broadcast frames are ignored (another program may share the port)."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            sock.bind((bind_ip, port))
-        except OSError as err:
-            raise ControlError(f"cannot listen for broadcasts on {bind_ip}:{port}: {err}") from err
-        deadline = time.monotonic() + timeout_s
-        ignored = 0
-        while (left := deadline - time.monotonic()) > 0:
-            sock.settimeout(left)
-            try:
-                data, (ip, src_port) = sock.recvfrom(2048)
-            except TimeoutError:
-                break
-            try:
-                frame = decode_frame(data)
-                if frame.cmd_type != CmdType.MSG or frame.command != BROADCAST:
-                    raise ControlError("not a broadcast")
-                return DiscoveredLidar(ip, src_port, BroadcastInfo.unpack(frame.data))
-            except ControlError:
-                ignored += 1
-        raise ControlError(
-            f"no LiDAR broadcast on {bind_ip}:{port} within {timeout_s:g} s "
-            f"({ignored} other datagrams ignored)"
-        )
-    finally:
-        sock.close()
-
-
-class _Pending:
-    __slots__ = ("command", "event", "frame")
-
-    def __init__(self, command: tuple[int, int]) -> None:
-        self.command = command
-        self.event = threading.Event()
-        self.frame: Frame | None = None
-
-
-class LidarControl:
-    """Host side of the control channel to one LiDAR.
-
-    `connect` binds the host command socket, handshakes and starts two daemon threads: one reads
-    the command socket and hands ACKs to the waiting request by sequence number, one sends the
-    heartbeat every `heartbeat_interval_s` (1 Hz, as the SDK does). Requests are retried `retries`
-    times, waiting `timeout_s` for the ACK each time.
-    """
-
-    def __init__(
-        self,
-        *,
-        lidar_port: int = LIDAR_CMD_PORT,
-        broadcast_port: int = BROADCAST_PORT,
-        timeout_s: float = 0.5,
-        retries: int = 3,
-        heartbeat_interval_s: float = 1.0,
-    ) -> None:
-        self.lidar_port = lidar_port
-        self.broadcast_port = broadcast_port
-        self.timeout_s = timeout_s
-        self.retries = max(1, retries)
-        self.heartbeat_interval_s = heartbeat_interval_s
-        self.lidar_address: tuple[str, int] | None = None
-        self.handshake: HandshakeRequest | None = None
-        self.last_heartbeat: HeartbeatAck | None = None
-        self.heartbeats_acked = 0
-        self.heartbeats_missed = 0
-        self.messages = 0  # unsolicited MSG frames from the LiDAR (e.g. abnormal-status pushes)
-        self.bad_frames = 0
-        self._sock: socket.socket | None = None
-        self._seq = 0
-        self._pending: dict[int, _Pending] = {}
-        self._lock = threading.Lock()
-        self._send_lock = threading.Lock()
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
-
-    def __enter__(self) -> LidarControl:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    @property
-    def connected(self) -> bool:
-        return self.handshake is not None
-
-    def discover(self, timeout_s: float = 3.0, *, bind_ip: str = "0.0.0.0") -> DiscoveredLidar:
-        """Wait for a LiDAR broadcast on this client's broadcast port (see `discover`)."""
-        return discover(timeout_s, bind_ip=bind_ip, port=self.broadcast_port)
-
-    def connect(
-        self,
-        lidar_ip: str,
-        host_ip: str,
-        data_port: int = HOST_DATA_PORT,
-        cmd_port: int = HOST_CMD_PORT,
-        sensor_port: int = HOST_DATA_PORT,
-        *,
-        lidar_port: int | None = None,
-    ) -> None:
-        """Bind the host command socket to (host_ip, cmd_port) (0 picks a free port), handshake
-        and start the heartbeat. data_port and sensor_port are where the receiver listens."""
-        if self._sock is not None:
-            raise ControlError("already connected; disconnect first")
-        if lidar_port is not None:
-            self.lidar_port = lidar_port
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind((host_ip, cmd_port))
-        except OSError as err:
-            sock.close()
-            raise ControlError(f"cannot bind the command port {host_ip}:{cmd_port}: {err}") from err
-        sock.settimeout(0.05)
-        self._sock = sock
-        self.lidar_address = (lidar_ip, self.lidar_port)
-        self._stop.clear()
-        reader = threading.Thread(target=self._read_loop, name="livox-control-rx", daemon=True)
-        reader.start()
-        self._threads = [reader]
-        request = HandshakeRequest(host_ip, data_port, sock.getsockname()[1], sensor_port)
-        try:
-            ack = self._request(HANDSHAKE, request.pack())
-            self._check_ret(HANDSHAKE, ack)
-        except ControlError:
-            self._shutdown()
-            raise
-        self.handshake = request
-        beat = threading.Thread(target=self._heartbeat_loop, name="livox-heartbeat", daemon=True)
-        beat.start()
-        self._threads.append(beat)
-
-    def start_sampling(self) -> None:
-        self._check_ret(SAMPLING, self._request(SAMPLING, SamplingRequest(True).pack()))
-
-    def stop_sampling(self) -> None:
-        self._check_ret(SAMPLING, self._request(SAMPLING, SamplingRequest(False).pack()))
-
-    def set_utc(self, utc: UtcTime | SetUtcRequest) -> None:
-        """Send the set-UTC command; the LiDAR applies it at the next PPS edge."""
-        request = utc if isinstance(utc, SetUtcRequest) else SetUtcRequest.of(utc)
-        self._check_ret(SET_UTC, self._request(SET_UTC, request.pack()))
-
-    def heartbeat(self) -> HeartbeatAck:
-        """One heartbeat round trip (the background thread does this every second)."""
-        return HeartbeatAck.unpack(self._request(HEARTBEAT, b"", retries=1).data)
-
-    def disconnect(self) -> None:
-        """Tell the LiDAR to drop the link, then stop the threads and close the socket."""
-        if self._sock is None:
-            return
-        try:
-            if self.connected:
-                self._check_ret(DISCONNECT, self._request(DISCONNECT, b""))
-        finally:
-            self._shutdown()
-
-    def close(self) -> None:
-        """Disconnect if connected, ignoring a LiDAR that no longer answers."""
-        with contextlib.suppress(ControlError):
-            self.disconnect()
-        self._shutdown()
-
-    # -- internals --
-
-    def _shutdown(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            if t is not threading.current_thread():
-                t.join(timeout=2.0)
-        self._threads = []
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-        self.handshake = None
-
-    def _next_seq(self) -> int:
-        with self._lock:
-            seq = self._seq
-            self._seq = (self._seq + 1) & 0xFFFF
-            return seq
-
-    def _request(
-        self, command: tuple[int, int], body: bytes, *, retries: int | None = None
-    ) -> Frame:
-        sock, addr = self._sock, self.lidar_address
-        if sock is None or addr is None:
-            raise ControlError(f"cannot send {command_name(command)}: not connected")
-        seq = self._next_seq()
-        frame = Frame(CmdType.CMD, seq, command[0], command[1], body).encode()
-        pending = _Pending(command)
-        with self._lock:
-            self._pending[seq] = pending
-        tries = self.retries if retries is None else retries
-        try:
-            for _ in range(tries):
-                try:
-                    with self._send_lock:
-                        sock.sendto(frame, addr)
-                except OSError as err:
-                    raise ControlError(
-                        f"cannot send {command_name(command)} to {addr[0]}:{addr[1]}: {err}"
-                    ) from err
-                if pending.event.wait(self.timeout_s) and pending.frame is not None:
-                    return pending.frame
-        finally:
-            with self._lock:
-                self._pending.pop(seq, None)
-        raise ControlError(
-            f"no ACK to {command_name(command)} from {addr[0]}:{addr[1]} after {tries} "
-            f"{'try' if tries == 1 else 'tries'} of {self.timeout_s:g} s"
-        )
-
-    @staticmethod
-    def _check_ret(command: tuple[int, int], frame: Frame) -> None:
-        ack = GenericAck.unpack(frame.data)
-        if ack.ret_code != RET_SUCCESS:
-            raise ControlError(
-                f"LiDAR refused {command_name(command)}: ret_code {ack.ret_code}, expected 0"
-            )
-
-    def _read_loop(self) -> None:
-        sock = self._sock
-        assert sock is not None
-        while not self._stop.is_set():
-            try:
-                data, (ip, _port) = sock.recvfrom(2048)
-            except TimeoutError:
-                continue
-            except OSError:
-                return  # socket closed under us
-            if self.lidar_address is not None and ip != self.lidar_address[0]:
-                continue
-            try:
-                frame = decode_frame(data)
-            except ControlError:
-                self.bad_frames += 1
-                continue
-            if frame.cmd_type == CmdType.MSG:
-                self.messages += 1
-                continue
-            if frame.cmd_type != CmdType.ACK:
-                continue
-            with self._lock:
-                pending = self._pending.get(frame.seq)
-            if pending is None or pending.command != frame.command:
-                continue  # a late answer to a request that already gave up
-            pending.frame = frame
-            pending.event.set()
-
-    def _heartbeat_loop(self) -> None:
-        while not self._stop.wait(self.heartbeat_interval_s):
-            try:
-                ack = self.heartbeat()
-            except ControlError:
-                self.heartbeats_missed += 1
-                continue
-            self.last_heartbeat = ack
-            self.heartbeats_acked += 1

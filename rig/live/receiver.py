@@ -19,6 +19,7 @@ change of timestamp type (e.g. from PTP to GPS after a set-UTC).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import queue
 import select
@@ -31,8 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rig.control import HOST_DATA_PORT
 from rig.errors import RigError
+from rig.live.protocol import HOST_DATA_PORT
 from rig.livox import (
     DATA_TYPES,
     HEADER_DTYPE,
@@ -92,7 +93,7 @@ class DatagramBatch:
 
     def payloads(self) -> list[bytes]:
         """Every datagram as bytes, in arrival order."""
-        view = memoryview(self.buffer)
+        view = self.buffer.data
         return [
             view[o : o + n].tobytes() for o, n in zip(self.offsets.tolist(), self.lengths.tolist())
         ]
@@ -119,6 +120,18 @@ class ReceiverStats:
         return sum(self.bad.values())
 
 
+@dataclass
+class StreamCounts:
+    """The good packets' counts by kind, and the gaps and clock steps between point packets."""
+
+    point_packets: int = 0
+    imu_packets: int = 0
+    points: int = 0
+    gaps: int = 0
+    missing: int = 0
+    time_jumps: int = 0
+
+
 class _GapTracker:
     """Gap counting across batches, vectorised per batch."""
 
@@ -126,24 +139,20 @@ class _GapTracker:
         self.gap_factor = gap_factor
         self.max_jump_ns = max_jump_ns
         self.last: dict[int, tuple[int, int]] = {}  # data type -> (timestamp_type, stamp ns)
-        self.gaps = 0
-        self.missing = 0
-        self.time_jumps = 0
-        self.point_packets = 0
-        self.imu_packets = 0
-        self.points = 0
+        self.counts = StreamCounts()
 
     def update(self, headers: np.ndarray) -> None:
+        c = self.counts
         dts = headers["data_type"]
         for dt in np.unique(dts).tolist():
             sel = dts == dt
             info = DATA_TYPES[dt]
             if info.data_type == DataType.IMU:
-                self.imu_packets += int(sel.sum())
+                c.imu_packets += int(sel.sum())
                 continue
             h = headers[sel]
-            self.point_packets += len(h)
-            self.points += len(h) * info.points_per_packet
+            c.point_packets += len(h)
+            c.points += len(h) * info.points_per_packet
             tt = h["timestamp_type"].astype(np.int64)
             ns = stamps_to_ns(h["timestamp"], tt)
             if dt in self.last:
@@ -158,9 +167,9 @@ class _GapTracker:
             same = tt[1:] == tt[:-1]
             step = same & ((jump < 0) | (jump > self.max_jump_ns))
             gap = same & ~step & (jump > self.gap_factor * spacing)
-            self.time_jumps += int(step.sum()) + int((~same).sum())
-            self.gaps += int(gap.sum())
-            self.missing += int(np.maximum(np.rint(jump[gap] / spacing) - 1, 1).sum())
+            c.time_jumps += int(step.sum()) + int((~same).sum())
+            c.gaps += int(gap.sum())
+            c.missing += int(np.maximum(np.rint(jump[gap] / spacing) - 1, 1).sum())
 
 
 class UdpReceiver:
@@ -220,7 +229,7 @@ class UdpReceiver:
     def __enter__(self) -> UdpReceiver:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def start(self, *, duration_s: float | None = None, max_packets: int | None = None) -> None:
@@ -280,17 +289,11 @@ class UdpReceiver:
 
     def stats(self) -> ReceiverStats:
         """A snapshot of the counts (safe to call from any thread while running)."""
-        g = self._gaps
         end = self._t1 if self._t1 is not None else time.monotonic()
         return ReceiverStats(
-            packets=self._packets,
-            bytes=self._bytes,
-            point_packets=g.point_packets,
-            imu_packets=g.imu_packets,
-            points=g.points,
-            gaps=g.gaps,
-            missing=g.missing,
-            time_jumps=g.time_jumps,
+            self._packets,
+            self._bytes,
+            **dataclasses.asdict(self._gaps.counts),
             bad={r: n for r, n in zip(BAD_REASONS, self._bad) if n},
             elapsed_s=0.0 if self._t0 is None else end - self._t0,
         )
@@ -407,9 +410,6 @@ def _kernel_times(ancs: list) -> np.ndarray:
     return out
 
 
-# --- writing batches -----------------------------------------------------------------------------
-
-
 def source_runs(batch: DatagramBatch) -> list[tuple[int, int, tuple[str, int]]]:
     """(start, end, source) of each run of consecutive datagrams from one source, in order."""
     idx = batch.source_index
@@ -417,22 +417,3 @@ def source_runs(batch: DatagramBatch) -> list[tuple[int, int, tuple[str, int]]]:
         return []
     cuts = [0, *(np.flatnonzero(np.diff(idx)) + 1).tolist(), len(idx)]
     return [(lo, hi, batch.sources[int(idx[lo])]) for lo, hi in itertools.pairwise(cuts)]
-
-
-def write_batch_pcap(writer, batch: DatagramBatch, dst: tuple[str, int]) -> None:
-    """Append a batch to a `rig.recording.PcapWriter` in arrival order, each datagram with its real
-    source address and receive time."""
-    for lo, hi, src in source_runs(batch):
-        writer.write_datagrams(
-            batch.buffer,
-            batch.offsets[lo:hi],
-            batch.lengths[lo:hi],
-            batch.recv_ns[lo:hi],
-            src,
-            dst,
-        )
-
-
-def write_batch_lvx(writer, batch: DatagramBatch, device_index: int = 0) -> None:
-    """Append a batch to a `rig.recording.LvxWriter` as packages of device `device_index`."""
-    writer.write_datagrams(batch.buffer, batch.offsets, batch.lengths, device_index)
