@@ -30,7 +30,7 @@ import open3d.core as o3c
 
 from rig.sim import build_world, get_preset, simulate
 from rig.sim.presets import rng_for
-from rig.sim.simulate import camera_intrinsics
+from rig.sim.simulator import camera_intrinsics
 from rig.sim.tele15 import POINT_INTERVAL_NS, Tele15Model, lidar_poses
 from rig.sim.vz2000 import scan_grid
 

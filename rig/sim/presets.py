@@ -1,7 +1,7 @@
-"""Simulation presets: an explicit table of frozen records, one per size of capture.
+"""Simulation presets: an explicit table, one row per size of capture.
 
-`tiny` is for tests (seconds), `demo` for the README demo (well under two minutes on two cores),
-`full` for benchmarks (the real camera's 1536 x 1024 pixels, dense TLS scans).
+`tiny` is for tests, `demo` for the README demo, `full` for benchmarks (the real camera's
+1536 x 1024 pixels, dense TLS scans).
 """
 
 from __future__ import annotations
@@ -21,68 +21,28 @@ class Preset:
     image_scale: float  # of the full 1536 x 1024 camera
     n_stations: int
     dwell_s: float  # how long the vehicle stands still at each station
-    lead_in_m: float  # drive from the start to the first station
     station_gap_m: float  # drive between stations
-    lead_out_m: float  # drive after the last station
     cruise_mps: float
     street_length_m: float  # the built-up street; far structures continue beyond it to ~1 km
     n_moving_cars: int
     tls_step_deg: float  # angular step of the VZ-2000 panorama, both axes
-    init_error_m: float  # of the rough T_lidar_tls written to rig.yaml
-    init_error_deg: float
+    init_error_m: float = 0.5  # of the rough T_lidar_tls written to rig.yaml
+    init_error_deg: float = 2.0
     extrinsic_error_m: float = 0.005  # of rig.yaml's T_cam_lidar: a good target calibration
     extrinsic_error_deg: float = 0.1
-    shadows: bool = True
-    chunk_s: float = 0.25  # LiDAR rays cast per batch (memory vs. overhead)
 
 
+# The columns are Preset's fields from image_scale to tls_step_deg, in order.
 PRESETS: dict[str, Preset] = {
-    "tiny": Preset(
-        name="tiny",
-        image_scale=0.125,  # 192 x 128
-        n_stations=2,
-        dwell_s=1.0,
-        lead_in_m=0.0,
-        station_gap_m=4.0,
-        lead_out_m=0.0,
-        cruise_mps=4.0,
-        street_length_m=90.0,
-        n_moving_cars=2,
-        tls_step_deg=0.4,
-        init_error_m=0.5,
-        init_error_deg=2.0,
-    ),
-    "demo": Preset(
-        name="demo",
-        image_scale=0.3125,  # 480 x 320
-        n_stations=2,
-        dwell_s=3.0,
-        lead_in_m=0.0,
-        station_gap_m=30.0,
-        lead_out_m=0.0,
-        cruise_mps=6.0,
-        street_length_m=160.0,
-        n_moving_cars=3,
-        tls_step_deg=0.15,
-        init_error_m=0.5,
-        init_error_deg=2.0,
-    ),
-    "full": Preset(
-        name="full",
-        image_scale=1.0,  # 1536 x 1024
-        n_stations=3,
-        dwell_s=3.0,
-        lead_in_m=0.0,
-        station_gap_m=20.0,
-        lead_out_m=0.0,
-        cruise_mps=7.0,
-        street_length_m=240.0,
-        n_moving_cars=6,
-        tls_step_deg=0.08,
-        init_error_m=0.5,
-        init_error_deg=2.0,
-    ),
-}
+    name: Preset(name, *row)
+    for name, row in {
+        #         image   stations  dwell  station  cruise  street  moving  TLS step
+        #         scale             s      gap m    m/s     m       cars    deg
+        "tiny": (0.125,   2,        1.0,   4.0,     4.0,    90.0,   2,      0.4),   # 192 x 128
+        "demo": (0.3125,  2,        3.0,   30.0,    6.0,    160.0,  3,      0.15),  # 480 x 320
+        "full": (1.0,     3,        3.0,   20.0,    7.0,    240.0,  6,      0.08),  # 1536 x 1024
+    }.items()
+}  # fmt: skip
 
 
 def get_preset(name: str) -> Preset:

@@ -103,7 +103,7 @@ def test_ply_roundtrip_with_trimesh(tmp_path):
 def test_tripod_stands_beside_the_sensors_out_of_the_cameras_view_and_sees_most_of_it():
     from rig.geometry import invert
     from rig.sim import PRESETS
-    from rig.sim.simulate import HFOV_DEG, build_world
+    from rig.sim.simulator import HFOV_DEG, build_world
     from rig.sim.vz2000 import _camera_view, _visible_fraction, place_tripod
 
     w = build_world(PRESETS["tiny"], 0)

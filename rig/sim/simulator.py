@@ -67,7 +67,7 @@ from rig.sim.truth import (
     write_trajectory,
 )
 
-Progress = Callable[[str, int, int], None]  # (stage, done, total)
+SimulateCallback = Callable[[str, int, int], None]  # (stage, done, total)
 
 FULL_WIDTH, FULL_HEIGHT = 1536, 1024
 HFOV_DEG = 41.3
@@ -76,6 +76,7 @@ LIDAR_IP, HOST_IP = "192.168.1.112", "192.168.1.50"
 BROADCAST_CODE = "0TFDG3U99101431"  # a made-up Tele-15 serial + suffix 1
 FORMATS = ("pcap", "lvx")
 WINDOW_MARGIN_NS = 100_000_000  # rig.yaml's windows sit this far inside the exact stops
+LIDAR_CHUNK_S = 0.25  # LiDAR rays cast per batch (memory vs. overhead)
 
 
 @dataclass(frozen=True)
@@ -115,7 +116,7 @@ def simulate(
     bayer: str | None = None,
     time_sync: str = "ptp",
     force: bool = False,
-    progress: Progress | None = None,
+    progress: SimulateCallback | None = None,
 ) -> SimulationResult:
     """Simulate a capture into `out_dir` (which must be absent or empty unless `force`).
 
@@ -247,14 +248,14 @@ class World:
 
 def build_world(p: Preset, seed: int) -> World:
     """Street, drive, mounting and traffic of a seed (no files)."""
-    stations_x = tuple(p.lead_in_m + k * p.station_gap_m for k in range(p.n_stations))
+    stations_x = tuple(k * p.station_gap_m for k in range(p.n_stations))
     scene = build_street(rng_for(seed, "scene"), p.street_length_m, stations_x)
     traj = plan_drive(
         rng_for(seed, "trajectory"),
         start_time_ns(seed),
-        lead_in_m=p.lead_in_m,
+        lead_in_m=0.0,
         station_gap_m=p.station_gap_m,
-        lead_out_m=p.lead_out_m,
+        lead_out_m=0.0,
         n_stations=p.n_stations,
         dwell_s=p.dwell_s,
         cruise_mps=p.cruise_mps,
@@ -279,7 +280,7 @@ def _write_lidar(root: Path, w: World, p: Preset, seed: int, formats, time_sync,
         power_on_ns=w.traj.t0_ns - int(rng.integers(60, 600)) * 1_000_000_000,
         timestamp_type=int(ts_type),
         seed=seed,
-        chunk_packets=max(50, int(p.chunk_s * 1e9 / tele15.PACKET_INTERVAL_NS)),
+        chunk_packets=max(50, int(LIDAR_CHUNK_S * 1e9 / tele15.PACKET_INTERVAL_NS)),
     )
     (root / "lidar").mkdir(exist_ok=True)
     net = rng_for(seed, "network")
@@ -391,7 +392,6 @@ def _write_camera(root, w: World, p: Preset, seed, intr, stations, bayer, progre
                 T_wc,
                 int(t),
                 rng_for(seed, "camera", i + 1),
-                shadows=p.shadows,
             )
             stem = f"frame_{i:06d}"
             at = [s for s in stations if s.window_ns[0] <= t <= s.window_ns[1]]
