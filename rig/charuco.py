@@ -198,7 +198,10 @@ def _view_points(spec: CharucoBoardSpec, image: np.ndarray, min_corners: int):
         return f"{len(ids)} ChArUco corners found, need {min_corners}"
     if spec.board().checkCharucoCornersCollinear(ids.reshape(-1, 1)):
         return "the corners found are collinear"
-    obj, img = spec.board().matchImagePoints(corners.astype(np.float32).reshape(-1, 1, 2), ids)
+    # The stub asks for a sequence of arrays; OpenCV takes one (K, 1, 2) array as well.
+    obj, img = spec.board().matchImagePoints(  # type: ignore[call-overload]
+        corners.astype(np.float32).reshape(-1, 1, 2), ids
+    )
     return obj.reshape(-1, 3).astype(np.float32), img.reshape(-1, 2).astype(np.float32)
 
 
@@ -230,7 +233,10 @@ def calibrate_intrinsics(
         raise CameraError(
             f"calibrate_intrinsics: min_corners must be at least 4, got {min_corners}"
         )
-    size, used, objs, imgs = None, [], [], []
+    size: tuple[int, ...] | None = None
+    used: list[int] = []
+    objs: list[np.ndarray] = []
+    imgs: list[np.ndarray] = []
     rejected: dict[int, str] = {}
     for index, image in enumerate(images):
         shape = np.asarray(image).shape[:2]
@@ -248,6 +254,8 @@ def calibrate_intrinsics(
         used.append(index)
         objs.append(view[0])
         imgs.append(view[1])
+    if size is None:
+        raise CameraError("calibrate_intrinsics: no images given")
     fit = _calibrate(objs, imgs, size, used, rejected, min_views, n_dist)
     if max_view_error_px is not None:
         keep = fit[3] <= max_view_error_px
@@ -273,9 +281,16 @@ def calibrate_intrinsics(
     )
 
 
-def _calibrate(objs, imgs, size, used, rejected, min_views, n_dist):
-    if size is None:
-        raise CameraError("calibrate_intrinsics: no images given")
+def _calibrate(
+    objs: list[np.ndarray],
+    imgs: list[np.ndarray],
+    size: tuple[int, ...],
+    used: list[int],
+    rejected: dict[int, str],
+    min_views: int,
+    n_dist: int,
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(RMS px, K, distortion, per-view RMS px, board poses) of the views, or CameraError."""
     if len(objs) < min_views:
         first = "; ".join(f"image {i}: {r}" for i, r in sorted(rejected.items())[:3])
         raise CameraError(
@@ -284,7 +299,8 @@ def _calibrate(objs, imgs, size, used, rejected, min_views, n_dist):
         )
     h, w = size
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(
+    # The stub does not allow None for K and the distortion, which OpenCV then creates.
+    rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(  # type: ignore[call-overload]
         objs, imgs, (w, h), None, None, flags=_DIST_FLAGS[n_dist], criteria=criteria
     )
     poses = np.stack([_pose(r, t) for r, t in zip(rvecs, tvecs)])

@@ -46,6 +46,7 @@ Twists
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from rig.errors import RigError
@@ -64,7 +65,7 @@ T_cam_lidar_nominal.setflags(write=False)
 _SMALL_ANGLE = 1e-6
 
 
-def make_T(R: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
+def make_T(R: npt.ArrayLike, t: npt.ArrayLike | None = None) -> np.ndarray:
     """Build a (..., 4, 4) float64 transform from rotations (..., 3, 3) and translations (..., 3)."""
     R = np.asarray(R, dtype=np.float64)
     t = np.zeros(R.shape[:-1]) if t is None else np.asarray(t, dtype=np.float64)
@@ -95,7 +96,7 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     points = np.asarray(points)
     if points.shape[-1:] != (3,):
         raise GeometryError(f"transform_points: expected points (N, 3), got shape {points.shape}")
-    dtype = np.float32 if points.dtype == np.float32 else np.float64
+    dtype = np.dtype(np.float32 if points.dtype == np.float32 else np.float64)
     R = T[:3, :3].astype(dtype)
     t = T[:3, 3].astype(dtype)
     return points.astype(dtype, copy=False) @ R.T + t

@@ -12,8 +12,10 @@ follow at the sensor's point interval, and all returns of a multi-return sample 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 
@@ -498,13 +500,15 @@ def _strided(rows: np.ndarray, info: DataTypeInfo, name: str, shape_tail: tuple 
     """A per-return field of every point as a strided view (n_packets, samples, returns, *tail).
 
     Views straight into the datagram rows, so the conversions below make one pass each."""
-    sample = info.sample_dtype
+    fields = _fields(info.sample_dtype)
     if info.returns == 1:
-        base, ret_stride = sample.fields[name][1], 0
+        base, ret_stride = fields[name][1], 0
+        dtype = np.dtype(fields[name][0])
     else:
-        ret = sample.fields["ret"][0].base
-        base, ret_stride = sample.fields["ret"][1] + ret.fields[name][1], ret.itemsize
-    dtype = np.dtype(sample.fields[name][0] if info.returns == 1 else ret.fields[name][0])
+        ret = fields["ret"][0].base
+        ret_fields = _fields(ret)
+        base, ret_stride = fields["ret"][1] + ret_fields[name][1], ret.itemsize
+        dtype = np.dtype(ret_fields[name][0])
     if shape_tail:
         dtype = np.dtype("<i4")
     return np.ndarray(
@@ -516,13 +520,21 @@ def _strided(rows: np.ndarray, info: DataTypeInfo, name: str, shape_tail: tuple 
     )
 
 
+def _fields(dtype: np.dtype) -> Mapping[str, tuple[Any, ...]]:
+    """The fields of a structured dtype: name -> (dtype, offset[, title])."""
+    fields = dtype.fields
+    if fields is None:
+        raise PacketError(f"expected a structured dtype, got {dtype}")
+    return fields
+
+
 def _angle(rows: np.ndarray, info: DataTypeInfo, name: str) -> np.ndarray:
     """Shared zenith/azimuth of each sample, radians, (n_packets, samples, 1)."""
     raw = np.ndarray(
         shape=(rows.shape[0], info.samples, 1),
         dtype="<u2",
         buffer=rows,
-        offset=HEADER_SIZE + info.sample_dtype.fields[name][1],
+        offset=HEADER_SIZE + _fields(info.sample_dtype)[name][1],
         strides=(info.payload_size, info.sample_size, 0),
     )
     return raw.astype(np.float32) * np.float32(np.pi / 18000.0)
@@ -533,16 +545,17 @@ def _decode_points(
 ) -> LidarPoints:
     """rows: (n_packets,) void records of one data type, contiguous."""
     n, s, r = rows.shape[0], info.samples, info.returns
+    xyz: np.ndarray
     if info.spherical:
         depth_mm = _strided(rows, info, "depth")
         depth = depth_mm.astype(np.float32) * np.float32(1e-3)
         theta, phi = _angle(rows, info, "theta"), _angle(rows, info, "phi")
         sin_t = np.sin(theta)
-        xyz = np.empty((n, s, r, 3), np.float32)
-        np.multiply(depth, sin_t * np.cos(phi), out=xyz[..., 0])
-        np.multiply(depth, sin_t * np.sin(phi), out=xyz[..., 1])
-        np.multiply(depth, np.cos(theta), out=xyz[..., 2])
-        xyz = xyz.reshape(-1, 3)
+        grid = np.empty((n, s, r, 3), np.float32)
+        np.multiply(depth, sin_t * np.cos(phi), out=grid[..., 0])
+        np.multiply(depth, sin_t * np.sin(phi), out=grid[..., 1])
+        np.multiply(depth, np.cos(theta), out=grid[..., 2])
+        xyz = grid.reshape(-1, 3)
         valid = (depth_mm != 0).reshape(-1)
         xyz[~valid] = 0.0
     else:

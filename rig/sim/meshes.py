@@ -51,7 +51,8 @@ class PartBuilder:
         self._n = 0
 
     def new_object(self, tint=(1.0, 1.0, 1.0), variant: int = 0) -> int:
-        self._tints.append(tuple(float(c) for c in tint))
+        r, g, b = (float(c) for c in tint)
+        self._tints.append((r, g, b))
         self._variants.append(int(variant))
         return len(self._tints) - 1
 

@@ -45,6 +45,11 @@ class Hits:
         return self.part >= 0
 
 
+_CPU = o3c.Device(
+    "CPU:0"
+)  # Open3D's default device, named (its stub makes dtype and device required)
+
+
 def _scene_of(parts) -> tuple[o3d.t.geometry.RaycastingScene, dict[int, int]]:
     scene = o3d.t.geometry.RaycastingScene()
     ids: dict[int, int] = {}
@@ -52,8 +57,8 @@ def _scene_of(parts) -> tuple[o3d.t.geometry.RaycastingScene, dict[int, int]]:
         if part.n_faces == 0:
             continue
         gid = scene.add_triangles(
-            o3c.Tensor(np.ascontiguousarray(part.vertices, np.float32)),
-            o3c.Tensor(np.ascontiguousarray(part.faces, np.uint32)),
+            o3c.Tensor(np.ascontiguousarray(part.vertices, np.float32), o3c.float32, _CPU),
+            o3c.Tensor(np.ascontiguousarray(part.faces, np.uint32), o3c.uint32, _CPU),
         )
         ids[int(gid)] = i
     return scene, ids
@@ -73,7 +78,7 @@ def _rays(origins: np.ndarray, dirs: np.ndarray) -> o3c.Tensor:
     rays = np.empty((len(origins), 6), np.float32)
     rays[:, :3] = origins
     rays[:, 3:] = dirs
-    return o3c.Tensor(rays)
+    return o3c.Tensor(rays, o3c.float32, _CPU)
 
 
 class Caster:

@@ -519,10 +519,10 @@ def make_car_mover(
     add_car(b["car"], b["car_window"], b["tyre"], objs, shape, np.eye(4))
     parts = tuple(bld.build() for _, bld in sorted(b.items()))
     radius = float(np.hypot(np.hypot(shape.length / 2, shape.width / 2), shape.roof / 2)) + 0.1
+    x, y, z = (float(c) for c in origin)
     return Mover(
-        name, parts, tuple(float(c) for c in origin), float(yaw), float(speed), int(t0_ns),
-        radius, shape.roof / 2,
-    )  # fmt: skip
+        name, parts, (x, y, z), float(yaw), float(speed), int(t0_ns), radius, shape.roof / 2
+    )
 
 
 def ego_vehicle_parts() -> tuple[Part, ...]:

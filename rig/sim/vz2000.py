@@ -165,16 +165,15 @@ def write_las(path: str | os.PathLike, scan_: TlsScan, date: dt.date) -> None:
         las.write(out.file)
 
 
-_PLY_DTYPE = np.dtype(
-    [
-        ("x", "<f8"),
-        ("y", "<f8"),
-        ("z", "<f8"),
-        ("amplitude", "<f4"),
-        ("reflectance", "<f4"),
-        ("gps_time", "<f8"),
-    ]
-)
+_PLY_FIELDS = [
+    ("x", "<f8"),
+    ("y", "<f8"),
+    ("z", "<f8"),
+    ("amplitude", "<f4"),
+    ("reflectance", "<f4"),
+    ("gps_time", "<f8"),
+]
+_PLY_DTYPE = np.dtype(_PLY_FIELDS)
 
 
 def write_ply(path: str | os.PathLike, scan_: TlsScan) -> None:
@@ -186,8 +185,7 @@ def write_ply(path: str | os.PathLike, scan_: TlsScan) -> None:
     rec["reflectance"] = scan_.reflectance
     rec["gps_time"] = scan_.gps_time
     props = "".join(
-        f"property {'double' if rec.dtype[name].itemsize == 8 else 'float'} {name}\n"
-        for name in rec.dtype.names
+        f"property {'double' if kind == '<f8' else 'float'} {name}\n" for name, kind in _PLY_FIELDS
     )
     head = (
         "ply\nformat binary_little_endian 1.0\n"
