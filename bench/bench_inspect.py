@@ -1,13 +1,13 @@
 """Benchmark: reading a 60 s Tele-15 LVX file (14.4 M points), ours vs the PyPI peer livox-lvx.
 
-Run by hand from the repository root:
+Run by hand against the installed package (`pip install -e .`, the `bench` extra for the peer):
 
-    .venv/bin/pip install livox-lvx==0.2.1     # the peer (the `bench` extra)
-    .venv/bin/python bench/bench_inspect.py [--lvx PATH] [--seconds 60] [--repeat 3]
+    .venv/bin/pip install livox-lvx==0.2.1     # the peer
+    .venv/bin/python bench/bench_inspect.py [--lvx PATH] [--capture PCAP] [--seconds 60] [--repeat 3]
 
 It builds the file (unless --lvx names an existing one) by repeating the real capture's packets
-(../shared/data/livox_tele15_small.pcap) with their stamps shifted, or synthetic Tele-15 packets
-when the capture is absent, then times:
+(--capture, by default ../shared/data/livox_tele15_small.pcap beside the repository) with their
+stamps shifted, or synthetic Tele-15 packets when the capture is absent, then times:
   (a) in-process decode: `LvxReader.chunks()` over the whole file (M points/s, point slots);
   (b) `lead-inspect FILE --json` as a whole process, Python start-up included;
   (c) the peer reading every point of the same file as a whole process;
@@ -17,6 +17,7 @@ and prints each figure and the ratio ours / peer. Figures are the best of --repe
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import resource
@@ -28,13 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import rig
+from rig import livox
+from rig.recording import LvxDevice, LvxReader, LvxWriter, PcapReader
 
-from rig import livox  # noqa: E402
-from rig.recording import LvxDevice, LvxReader, LvxWriter, PcapReader  # noqa: E402
-
-REAL_CAPTURE = ROOT.parent / "shared/data/livox_tele15_small.pcap"
+REAL_CAPTURE = Path(__file__).resolve().parents[2] / "shared/data/livox_tele15_small.pcap"
 POINT_SPACING_NS = 96 * livox.POINT_INTERVAL_NS_EXTENDED  # 399,360 ns
 IMU_PERIOD_NS = 5_000_000
 
@@ -51,12 +50,12 @@ print(points)
 """
 
 
-def source_datagrams() -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+def source_datagrams(capture: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     """One stretch of Tele-15 traffic: (flat buffer, offsets, lengths, where it came from)."""
-    if REAL_CAPTURE.exists():
-        parts = [c.payloads() for c in PcapReader(REAL_CAPTURE).datagram_chunks()]
+    if capture.exists():
+        parts = [c.payloads() for c in PcapReader(capture).datagram_chunks()]
         payloads = [p for chunk in parts for p in chunk]
-        origin = f"real capture {REAL_CAPTURE.name} ({len(payloads)} datagrams)"
+        origin = f"real capture {capture.name} ({len(payloads)} datagrams)"
     else:
         payloads = synthetic_datagrams(926)
         origin = "synthetic Tele-15 packets (real capture absent)"
@@ -90,9 +89,9 @@ def synthetic_datagrams(n_point: int) -> list[bytes]:
     return [p for _, p in merged]
 
 
-def build_lvx(path: Path, seconds: float) -> tuple[int, str]:
+def build_lvx(path: Path, seconds: float, capture: Path) -> tuple[int, str]:
     """Write `seconds` of Tele-15 traffic to an LVX v1.1 file; returns (point slots, origin)."""
-    buf, offsets, lengths, origin = source_datagrams()
+    buf, offsets, lengths, origin = source_datagrams(capture)
     is_point = livox.PAYLOAD_SIZE_BY_TYPE[buf[offsets + 9]] != 42
     n_point = int(is_point.sum())
     span = n_point * POINT_SPACING_NS
@@ -117,18 +116,27 @@ def time_inprocess(path: Path) -> tuple[float, float, int]:
 
 
 def lead_inspect_command(path: Path) -> list[str]:
-    script = ROOT / ".venv/bin/lead-inspect"
+    """The installed console script, beside this interpreter (else the same entry point)."""
+    script = Path(sys.executable).parent / "lead-inspect"
     if script.exists():
         return [str(script), str(path), "--json"]
     code = "import sys, cli; sys.exit(cli.inspect_main())"
     return [sys.executable, "-c", code, str(path), "--json"]
 
 
+def compile_installed() -> None:
+    """An installed package has its .pyc files (pip compiles them, as it did for the peer); with
+    PYTHONDONTWRITEBYTECODE set, every start would recompile the package's source instead."""
+    cli = importlib.util.find_spec("cli")
+    paths = [str(Path(rig.__file__).parent), *([cli.origin] if cli and cli.origin else [])]
+    subprocess.run([sys.executable, "-m", "compileall", "-q", *paths], check=True)
+
+
 def time_process(cmd: list[str]) -> tuple[float, float, str]:
     """(wall s, CPU s = user + sys of the child, stdout) of one whole process."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True)
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True)
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -138,19 +146,19 @@ def time_process(cmd: list[str]) -> tuple[float, float, str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--lvx", type=Path, help="use (or create) this LVX file")
+    parser.add_argument("--capture", type=Path, default=REAL_CAPTURE, help="pcap to repeat")
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--skip-peer", action="store_true")
     args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        run(args, args.lvx or Path(tmp) / "bench.lvx")
 
-    tmp = None
-    path = args.lvx
-    if path is None:
-        tmp = tempfile.TemporaryDirectory()
-        path = Path(tmp.name) / "bench_60s.lvx"
+
+def run(args: argparse.Namespace, path: Path) -> None:
     if not path.exists():
         start = time.perf_counter()
-        slots, origin = build_lvx(path, args.seconds)
+        slots, origin = build_lvx(path, args.seconds, args.capture)
         print(
             f"built {path} ({path.stat().st_size / 1e6:.1f} MB, {slots / 1e6:.2f} M point slots) "
             f"from {origin} in {time.perf_counter() - start:.2f} s"
@@ -160,21 +168,13 @@ def main() -> None:
     print(f"load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())} (others' work "
           "on this machine makes wall times noisy; CPU times are steadier)")  # fmt: skip
     runs = [time_inprocess(path) for _ in range(args.repeat)]
-    t_in, c_in, slots = (
-        min(runs[i][0] for i in range(len(runs))),
-        min(r[1] for r in runs),
-        runs[0][2],
-    )
+    t_in, c_in, slots = min(r[0] for r in runs), min(r[1] for r in runs), runs[0][2]
     print(
         f"(a) in-process decode: best wall {t_in:.3f} s = {slots / t_in / 1e6:.1f} M points/s; "
         f"best CPU {c_in:.3f} s = {slots / c_in / 1e6:.1f} M points/s ({slots:,} point slots)"
     )
 
-    # An installed package has its .pyc files (pip compiles them, as it did for the peer); this
-    # sandbox sets PYTHONDONTWRITEBYTECODE, which would recompile ~3k lines at every start.
-    subprocess.run(
-        [sys.executable, "-m", "compileall", "-q", "rig", "cli.py"], cwd=ROOT, check=True
-    )
+    compile_installed()
     cmd = lead_inspect_command(path)
     runs = [time_process(cmd) for _ in range(args.repeat)]
     best, best_cpu = min(r[0] for r in runs), min(r[1] for r in runs)
@@ -198,10 +198,9 @@ def main() -> None:
         f"({peer_points / t_peer / 1e6:.2f} M points/s), CPU {c_peer:.3f} s ({peer_points:,} points)"
     )
     print(
-        f"ratio ours/peer (whole process): wall {t_peer / best:.1f}x, CPU {c_peer / best_cpu:.1f}x"
+        f"speed ours / peer (whole process, peer time over ours): wall {t_peer / best:.1f}x, "
+        f"CPU {c_peer / best_cpu:.1f}x"
     )
-    if tmp is not None:
-        tmp.cleanup()
 
 
 if __name__ == "__main__":

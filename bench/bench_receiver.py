@@ -1,6 +1,6 @@
 """Benchmark: the live UDP receiver at 10x the Tele-15 packet rate (25,000 datagrams/s) on loopback.
 
-Run by hand from the repository root:
+Run by hand against the installed package:
 
     .venv/bin/python bench/bench_receiver.py [--rate 25000] [--seconds 10] [--bad-every 1000]
                                              [--no-decode] [--no-baseline]
@@ -25,19 +25,14 @@ import argparse
 import multiprocessing as mp
 import resource
 import socket
-import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from rig import livox  # noqa: E402
-from rig.errors import PacketError  # noqa: E402
-from rig.live import UdpReceiver  # noqa: E402
+from rig import livox
+from rig.errors import PacketError
+from rig.live import UdpReceiver
 
 SPACING_NS = 96 * livox.POINT_INTERVAL_NS_EXTENDED
 CHUNK = 2500  # datagrams prepared at once by the sender
@@ -211,6 +206,7 @@ def main() -> int:
     print("ratio ours / baseline:")
     print(f"  received    {st.packets / max(brecv, 1):.3f}")
     print(f"  CPU per received packet {(cpu / max(st.packets, 1)) / (bcpu / max(brecv, 1)):.3f}")
+    print(f"  wall        {wall / bwall:.3f} (both paced by the sender)")
     return 0 if exact else 1
 
 

@@ -1,5 +1,7 @@
 """Simulation throughput per stage, and bare Open3D ray casting of the same rays as the peer.
 
+Run by hand against the installed package:
+
     .venv/bin/python bench/bench_simulate.py [--preset demo] [--seed 0] [--keep DIR]
 
 Runs `rig.sim.simulate` for a preset and prints, per stage, what it made per wall-clock second:
@@ -8,8 +10,9 @@ points/s (ray cast at each point's own pose, measured, packed, written to pcap a
 points/s (panorama cast, measured, written to LAS and PLY). The peer is Open3D's RaycastingScene
 alone on the same street: a depth image from `create_rays_pinhole` at the camera's size, one
 second of Tele-15 beams and a TLS panorama block, cast bare (no shading, noise or files); the
-ratio says how much of each stage the ray casting is. Timing on a shared machine is noisy: the
-load average at the start is printed with the figures.
+ratio says how much of each stage the ray casting is. Each stage's CPU time (every thread) is
+printed beside its wall time. Timing on a shared machine is noisy: the load average at the
+start is printed with the figures.
 """
 
 from __future__ import annotations
@@ -22,9 +25,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 import open3d as o3d
 import open3d.core as o3c
 
@@ -35,17 +35,19 @@ from rig.sim.tele15 import POINT_INTERVAL_NS, Tele15Model, lidar_poses
 from rig.sim.vz2000 import scan_grid
 
 
-def _best(fn, repeat: int) -> float:
-    best = np.inf
+def _best(fn, repeat: int) -> tuple[float, float]:
+    """(wall s, CPU s) of the fastest of `repeat` calls."""
+    best = (np.inf, np.inf)
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        best = min(best, time.perf_counter() - t)
+        best = min(best, (time.perf_counter() - t, time.process_time() - c))
     return best
 
 
-def _peer(preset_name: str, seed: int, repeat: int) -> dict[str, float]:
-    """Bare RaycastingScene rates on the preset's street (static parts only)."""
+def _peer(preset_name: str, seed: int, repeat: int) -> dict[str, tuple[float, float]]:
+    """Bare RaycastingScene rates on the preset's street (static parts only): stage ->
+    (items per wall second, items per CPU second)."""
     p = get_preset(preset_name)
     w = build_world(p, seed)
     scene = o3d.t.geometry.RaycastingScene()
@@ -72,10 +74,10 @@ def _peer(preset_name: str, seed: int, repeat: int) -> dict[str, float]:
     tls = o3c.Tensor(np.concatenate([origin, dirs], axis=1).astype(np.float32))
     tls_s = _best(lambda: scene.cast_rays(tls), repeat)
     return {
-        "camera": 1.0 / frame_s,
-        "lidar": n / lidar_s,
-        "tls": len(dirs) / tls_s,
-        "pixels": k.width * k.height,
+        "camera": (1.0 / frame_s[0], 1.0 / frame_s[1]),
+        "lidar": (n / lidar_s[0], n / lidar_s[1]),
+        "tls": (len(dirs) / tls_s[0], len(dirs) / tls_s[1]),
+        "pixels": (k.width * k.height, k.width * k.height),
     }
 
 
@@ -100,18 +102,22 @@ def main() -> int:
     peer = _peer(args.preset, args.seed, args.repeat)
     print(f"lead-simulate --preset {args.preset} --seed {args.seed}: {wall:.1f} s wall, "
           f"{cpu:.1f} s CPU (this process), {size / 1e6:.0f} MB written")  # fmt: skip
-    print(f"{'stage':<8} {'items':>12} {'unit':<10} {'seconds':>8} {'rate/s':>12} "
-          f"{'peer/s':>12} {'ours/peer':>9}")  # fmt: skip
+    print(f"{'stage':<8} {'items':>12} {'unit':<10} {'wall s':>8} {'CPU s':>8} {'rate/s':>12} "
+          f"{'peer/s':>12} {'ours/peer':>9} {'CPU ratio':>9}")  # fmt: skip
     for s in result.stages:
         ref = peer.get(s.name)
         # the peer casts rays: compare the TLS stage per ray too (sky rays give no point)
-        rays = result.counts["tls_rays"] / s.seconds if s.name == "tls" else s.rate
-        extra = f"{ref:12,.1f} {rays / ref:9.3f}" if ref else ""
-        print(f"{s.name:<8} {s.items:12,} {s.unit:<10} {s.seconds:8.2f} {s.rate:12,.1f} {extra}")
+        items = result.counts["tls_rays"] if s.name == "tls" else s.items
+        extra = ""
+        if ref:
+            per_cpu = items / s.cpu_seconds if s.cpu_seconds > 0 else float("inf")
+            extra = f"{ref[0]:12,.1f} {items / s.seconds / ref[0]:9.3f} {per_cpu / ref[1]:9.3f}"
+        print(f"{s.name:<8} {s.items:12,} {s.unit:<10} {s.seconds:8.2f} {s.cpu_seconds:8.2f} "
+              f"{s.rate:12,.1f} {extra}")  # fmt: skip
     print(f"tls rays/s (ours): {result.counts['tls_rays'] / result.stage('tls').seconds:,.0f}")
     print(
         f"peer = Open3D RaycastingScene.cast_rays alone (best of {args.repeat}): camera "
-        f"{peer['pixels']:,}-pixel depth images from create_rays_pinhole, 240,000 Tele-15 beams, "
+        f"{peer['pixels'][0]:,.0f}-pixel depth images from create_rays_pinhole, 240,000 Tele-15 beams, "
         "a 240-column TLS block"
     )
     return 0

@@ -81,10 +81,14 @@ LIDAR_CHUNK_S = 0.25  # LiDAR rays cast per batch (memory vs. overhead)
 
 @dataclass(frozen=True)
 class StageStats:
+    """One step of a simulation: what it made (`items` of `unit`) in `seconds` of wall-clock time
+    and `cpu_seconds` of the process's CPU time (every thread)."""
+
     name: str
     seconds: float
     items: int
     unit: str
+    cpu_seconds: float = 0.0
 
     @property
     def rate(self) -> float:
@@ -445,9 +449,10 @@ def _simulate_into(root: Path, p: Preset, seed: int, formats, bayer, time_sync, 
     counts: dict[str, int] = {}
 
     def timed(name: str, unit: str, fn):
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         result, items = fn()
-        stages.append(StageStats(name, time.perf_counter() - t0, int(items), unit))
+        wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+        stages.append(StageStats(name, wall, int(items), unit, cpu))
         return result
 
     def scene_stage():
