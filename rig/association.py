@@ -65,16 +65,15 @@ def _check_offset(max_offset_ns) -> int:
 
 @dataclass(frozen=True)
 class Association:
-    """Per frame (F,): index range [start, end) into the sorted points, the LiDAR-clock time
-    looked up (`lidar_time_ns` = frame stamp - clock offset), `ok`, `nearest_dt_ns`, `covered`
-    (see the module docstring)."""
+    """Per frame, (F,) each: the points of its window and how well they cover it (see the
+    module docstring)."""
 
-    start: np.ndarray
+    start: np.ndarray  # index range [start, end) into the sorted points
     end: np.ndarray
-    lidar_time_ns: np.ndarray
-    ok: np.ndarray
-    nearest_dt_ns: np.ndarray
-    covered: np.ndarray
+    lidar_time_ns: np.ndarray  # the LiDAR-clock time looked up: frame stamp - clock offset
+    ok: np.ndarray  # bool: some point within max_offset_ns of that time
+    nearest_dt_ns: np.ndarray  # the nearest point's stamp minus that time (NaN: no points)
+    covered: np.ndarray  # bool: the LiDAR data spans the whole window
 
     def __len__(self) -> int:
         return len(self.start)

@@ -167,22 +167,14 @@ MAX_PAYLOAD_SIZE = int(PAYLOAD_SIZE_BY_TYPE.max())
 
 @dataclass(frozen=True)
 class LidarPoints:
-    """Decoded returns, one row per point slot (no-return slots included, flagged by `valid`).
+    """Decoded returns, one row per point slot (no-return slots included, flagged by `valid`)."""
 
-    xyz: (N, 3) float32, metres, LiDAR frame; (0, 0, 0) where there was no return.
-    reflectivity: (N,) uint8, 0-150 diffuse 0-100 %, 151-255 retro-reflectors.
-    tag: (N,) uint8, raw tag byte (0 for data types 0/1 that carry none).
-    return_index: (N,) uint8, position of the return within its sample (0, 1, 2 for triple).
-    timestamp_ns: (N,) int64, time of the firing.
-    valid: (N,) bool, False for no-return slots.
-    """
-
-    xyz: np.ndarray
-    reflectivity: np.ndarray
-    tag: np.ndarray
-    return_index: np.ndarray
-    timestamp_ns: np.ndarray
-    valid: np.ndarray
+    xyz: np.ndarray  # (N, 3) float32, metres, LiDAR frame; (0, 0, 0) where there was no return
+    reflectivity: np.ndarray  # (N,) uint8, 0-150 diffuse 0-100 %, 151-255 retro-reflectors
+    tag: np.ndarray  # (N,) uint8, the raw tag byte (0 for data types 0/1 that carry none)
+    return_index: np.ndarray  # (N,) uint8, the return's place in its sample (0, 1, 2 for triple)
+    timestamp_ns: np.ndarray  # (N,) int64, time of the firing
+    valid: np.ndarray  # (N,) bool, False for no-return slots
 
     def __len__(self) -> int:
         return len(self.timestamp_ns)

@@ -59,17 +59,15 @@ def open_serial(url: str = "/dev/ttyUSB0", baud: int = 9600, *, timeout_s: float
 
 @dataclass
 class SyncCounts:
-    """What the sync has read: lines, RMC sentences among them, void fixes (no time), bad lines
-    (checksum, malformed, garbage), other sentences; set-UTC commands sent (`synced`) and not
-    acknowledged (`sync_failures`)."""
+    """What the sync has read, and the set-UTC commands it sent."""
 
     lines: int = 0
-    rmc: int = 0
-    void: int = 0
-    bad: int = 0
-    other: int = 0
-    synced: int = 0
-    sync_failures: int = 0
+    rmc: int = 0  # RMC sentences among the lines
+    void: int = 0  # RMC sentences without a fix (no usable time)
+    bad: int = 0  # checksum errors, malformed sentences, garbage
+    other: int = 0  # sentences other than RMC ($GPGGA, $GPGSA, ...)
+    synced: int = 0  # set-UTC commands the LiDAR acknowledged
+    sync_failures: int = 0  # set-UTC commands it did not
 
 
 class GnssTimeSync:

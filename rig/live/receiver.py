@@ -126,10 +126,10 @@ class StreamCounts:
 
     point_packets: int = 0
     imu_packets: int = 0
-    points: int = 0
-    gaps: int = 0
-    missing: int = 0
-    time_jumps: int = 0
+    points: int = 0  # point slots of the point packets, no-return slots included
+    gaps: int = 0  # jumps of more than gap_factor packet spacings between point packets
+    missing: int = 0  # point packets those gaps would have held
+    time_jumps: int = 0  # clock steps: a jump back or past max_jump_s, a timestamp type change
 
 
 class _GapTracker:

@@ -22,15 +22,7 @@ Modules, each depending only on those above it:
     convert      convert_recording: pcap <-> LVX bit for bit, or a point export
 """
 
-from rig.recording.batches import (
-    DEFAULT_FRAME_NS,
-    FrameCut,
-    PacketFrame,
-    RecordingStats,
-    concat_batches,
-    frame_starts,
-    slice_batch,
-)
+from rig.recording.batches import DEFAULT_FRAME_NS, PacketFrame, RecordingStats, frame_starts
 from rig.recording.convert import ConvertResult, DatagramRun, convert_recording, datagram_runs
 from rig.recording.datagrams import DatagramFile, datagram_buffer
 from rig.recording.export import (
@@ -77,7 +69,6 @@ __all__ = [
     "DatagramChunk",
     "DatagramFile",
     "DatagramRun",
-    "FrameCut",
     "LvxDevice",
     "LvxFrame",
     "LvxPackage",
@@ -94,7 +85,6 @@ __all__ = [
     "Summary",
     "Sweep",
     "SweepCutter",
-    "concat_batches",
     "convert_recording",
     "datagram_buffer",
     "datagram_runs",
@@ -103,7 +93,6 @@ __all__ = [
     "frame_starts",
     "open_recording",
     "read_ply",
-    "slice_batch",
     "summarize",
     "tag_counts",
     "write_csv",

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from pathlib import Path
-from types import TracebackType
 from typing import Self
 
 import numpy as np
@@ -92,7 +90,7 @@ def prefixed_datagrams(
     return out
 
 
-class DatagramFile:
+class DatagramFile(OutputFile):
     """A file of datagrams written under a temporary name and renamed to `path` by `close()`.
 
     `abort()`, or leaving a `with` block on an exception, removes the temporary file and leaves
@@ -100,42 +98,34 @@ class DatagramFile:
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
-        self.path = Path(path)
+        super().__init__(path)
         self.count = 0
-        self._out = OutputFile(self.path)
 
     def __enter__(self) -> Self:
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-
-    def close(self) -> None:
+    def commit(self) -> None:
         """Write what is still held back and rename the temporary file to `path`."""
-        if self._out.done:
+        if self.done:
             return
         try:
             self._flush()
         except BaseException:
-            self._out.discard()
+            self.discard()
             raise
-        self._out.commit()
+        super().commit()
+
+    def close(self) -> None:
+        """Finish the file (`commit`)."""
+        self.commit()
 
     def abort(self) -> None:
-        """Drop the temporary file; `path` is left untouched."""
-        self._out.discard()
+        """Drop the temporary file; `path` is left untouched (`discard`)."""
+        self.discard()
 
     def _flush(self) -> None:
         """Write what the format holds back until the end (LVX: the open frame)."""
 
     def _write(self, data: bytes | np.ndarray) -> None:
         # ndarray.data: the array's memory as a memoryview, written without a copy.
-        self._out.file.write(data.data if isinstance(data, np.ndarray) else data)
+        self.file.write(data.data if isinstance(data, np.ndarray) else data)

@@ -34,23 +34,18 @@ DEVICE_TYPES = {0: "Hub", 1: "Mid-40", 2: "Tele-15", 3: "Horizon", 6: "Mid-70", 
 
 @dataclass(frozen=True)
 class LvxDevice:
-    """One device info entry of an LVX file.
+    """One device info entry of an LVX file; roll .. z are the LiDAR's extrinsics, used when
+    `extrinsic_enable`."""
 
-    broadcast_code: the LiDAR's serial + suffix (<= 15 ASCII characters); hub_code: the Hub's, ""
-    without a hub. device_index: the index packages refer to (0 .. device_count - 1).
-    device_type: 1 Mid-40, 2 Tele-15, 3 Horizon, 6 Mid-70, 7 Avia (0 Hub).
-    roll, pitch, yaw: degrees; x, y, z: metres; the LiDAR's extrinsics, used when extrinsic_enable.
-    """
-
-    broadcast_code: str = ""
-    hub_code: str = ""
-    device_index: int = 0
-    device_type: int = DEVICE_TYPE_TELE15
+    broadcast_code: str = ""  # the LiDAR's serial + suffix, <= 15 ASCII characters
+    hub_code: str = ""  # the Hub's, "" without a hub
+    device_index: int = 0  # the index packages refer to, 0 .. device_count - 1
+    device_type: int = DEVICE_TYPE_TELE15  # 1 Mid-40, 2 Tele-15, 3 Horizon, 6 Mid-70, 7 Avia, 0 Hub
     extrinsic_enable: bool = False
-    roll: float = 0.0
+    roll: float = 0.0  # degrees
     pitch: float = 0.0
     yaw: float = 0.0
-    x: float = 0.0
+    x: float = 0.0  # metres
     y: float = 0.0
     z: float = 0.0
 

@@ -53,26 +53,23 @@ BATCH_BYTES = 1 << 20  # frames read and decoded together: ~770 Tele-15 packages
 
 @dataclass(frozen=True)
 class LvxFrame:
-    """One frame: its index and header offset, its packets decoded, and each packet's device.
+    """One frame: its index and header offsets, its packets decoded, and each packet's device."""
 
-    device_index: (P,) uint8, aligned with `batch.packets`.
-    """
-
-    index: int
-    offset: int
-    next_offset: int
+    index: int  # the header's frame_index
+    offset: int  # byte offset of the frame header (its current_offset)
+    next_offset: int  # byte offset of the next frame, as the header says
     devices: tuple[LvxDevice, ...]
     batch: PacketBatch
-    device_index: np.ndarray
+    device_index: np.ndarray  # (P,) uint8, aligned with `batch.packets`
 
 
 @dataclass(frozen=True)
 class LvxPackage:
-    """One raw package: the device it came from, the byte offset of its datagram, the datagram."""
+    """One raw package of an LVX file."""
 
-    device_index: int
-    offset: int
-    payload: bytes
+    device_index: int  # the device it came from
+    offset: int  # byte offset of its datagram in the file
+    payload: bytes  # the datagram
 
 
 @dataclass(frozen=True)

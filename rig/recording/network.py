@@ -36,21 +36,16 @@ _IPV6_FRAGMENT = 44
 
 @dataclass(frozen=True)
 class DatagramChunk:
-    """UDP payloads lying in one buffer (a block of the capture file).
+    """UDP payloads lying in one buffer (a block of the capture file)."""
 
-    buf: (B,) uint8, the file bytes from `base_offset` on; offsets, lengths: (n,) int64 payload
-    positions in `buf`; capture_ns: (n,) int64 capture time, ns since the Unix epoch;
-    src_ip: (n,) uint32 IPv4 source address (0 for IPv6); src_port, dst_port: (n,) uint16.
-    """
-
-    buf: np.ndarray
+    buf: np.ndarray  # (B,) uint8, the file bytes from `base_offset` on
     base_offset: int
-    offsets: np.ndarray
-    lengths: np.ndarray
-    capture_ns: np.ndarray
-    src_ip: np.ndarray
-    src_port: np.ndarray
-    dst_port: np.ndarray
+    offsets: np.ndarray  # (n,) int64, where each payload starts in `buf`
+    lengths: np.ndarray  # (n,) int64
+    capture_ns: np.ndarray  # (n,) int64 capture time, ns since the Unix epoch
+    src_ip: np.ndarray  # (n,) uint32 IPv4 source address (0 for IPv6)
+    src_port: np.ndarray  # (n,) uint16
+    dst_port: np.ndarray  # (n,) uint16
 
     def __len__(self) -> int:
         return len(self.offsets)

@@ -239,11 +239,7 @@ class PcapReader:
             while True:
                 data, base = win.data, win.base
                 n, i = len(data), 0
-                frames: list[int] = []
-                caplens: list[int] = []
-                origlens: list[int] = []
-                secs: list[int] = []
-                fracs: list[int] = []
+                frames = _FrameList()
                 stop = False
                 while i + 16 <= n:
                     sec, frac, caplen, origlen = rec.unpack_from(data, i)
@@ -267,16 +263,9 @@ class PcapReader:
                         )
                         i += 16 + caplen
                         continue
-                    frames.append(i + 16)
-                    caplens.append(caplen)
-                    origlens.append(origlen)
-                    secs.append(sec)
-                    fracs.append(frac)
+                    frames.add(i + 16, caplen, origlen, sec * 1_000_000_000 + frac * scale)
                     i += 16 + caplen
-                stamps = (
-                    np.array(secs, np.int64) * 1_000_000_000 + np.array(fracs, np.int64) * scale
-                )
-                yield _Block(data, base, _frames(frames, caplens, origlens, stamps))
+                yield _Block(data, base, frames.frames())
                 if stop:
                     return
                 need = 16 if i + 16 > n else 16 + rec.unpack_from(data, i)[2]
@@ -295,11 +284,7 @@ class PcapReader:
             while True:
                 data, base = win.data, win.base
                 n, i = len(data), 0
-                frames: list[int] = []
-                caplens: list[int] = []
-                origlens: list[int] = []
-                stamps: list[int] = []
-                links: list[int] = []
+                frames = _FrameList(with_links=True)
                 stop = False
                 while i + 12 <= n:
                     btype = struct.unpack_from(bo + "I", data, i)[0]
@@ -342,15 +327,9 @@ class PcapReader:
                     elif btype in (6, 3, 2):  # enhanced, simple, obsolete packet
                         parsed = self._packet_block(btype, data, i, blen, bo, interfaces, base)
                         if parsed is not None:
-                            fo, caplen, origlen, stamp, link = parsed
-                            frames.append(fo)
-                            caplens.append(caplen)
-                            origlens.append(origlen)
-                            stamps.append(stamp)
-                            links.append(link)
+                            frames.add(*parsed)
                     i += blen
-                frame_table = _frames(frames, caplens, origlens, np.array(stamps, np.int64), links)
-                yield _Block(data, base, frame_table)
+                yield _Block(data, base, frames.frames())
                 if stop:
                     return
                 need = 12
@@ -454,20 +433,32 @@ class PcapReader:
         return fo, caplen, origlen, stamp, itf.linktype
 
 
-def _frames(
-    offsets: list[int],
-    caplens: list[int],
-    origlens: list[int],
-    stamps: np.ndarray,
-    links: list[int] | None = None,
-) -> CapturedFrames:
-    return CapturedFrames(
-        np.array(offsets, np.int64),
-        np.array(caplens, np.int64),
-        np.array(origlens, np.int64),
-        stamps,
-        None if links is None else np.array(links, np.int64),
-    )
+class _FrameList:
+    """The frames a record walk finds in one block, gathered for `CapturedFrames`."""
+
+    def __init__(self, with_links: bool = False) -> None:
+        self.offsets: list[int] = []
+        self.caplen: list[int] = []
+        self.origlen: list[int] = []
+        self.capture_ns: list[int] = []
+        self.links: list[int] | None = [] if with_links else None
+
+    def add(self, offset: int, caplen: int, origlen: int, capture_ns: int, link: int = 0) -> None:
+        self.offsets.append(offset)
+        self.caplen.append(caplen)
+        self.origlen.append(origlen)
+        self.capture_ns.append(capture_ns)
+        if self.links is not None:
+            self.links.append(link)
+
+    def frames(self) -> CapturedFrames:
+        return CapturedFrames(
+            np.array(self.offsets, np.int64),
+            np.array(self.caplen, np.int64),
+            np.array(self.origlen, np.int64),
+            np.array(self.capture_ns, np.int64),
+            None if self.links is None else np.array(self.links, np.int64),
+        )
 
 
 class _Window:

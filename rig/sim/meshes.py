@@ -156,8 +156,8 @@ class CarShape:
 
     length: float = 4.4
     width: float = 1.8
-    body_top: float = 0.95
-    roof: float = 1.45
+    body_top: float = 0.95  # height of the body box's top, above the road
+    roof: float = 1.45  # height of the cabin's roof
     wheel_r: float = 0.32
 
     @staticmethod

@@ -62,12 +62,12 @@ class Tele15Model:
 
     f1_hz: float = 263.7  # prism rotation rates (opposite senses)
     f2_hz: float = 97.1
-    phase: float = 0.7
+    phase: float = 0.7  # radians, of the second prism against the first
     squircle: float = 3.0  # exponent of the rounded-rectangle outline
-    half_az_deg: float = 7.25
-    half_el_deg: float = 8.1
-    n_lasers: int = 6
-    laser_step_deg: float = 0.33
+    half_az_deg: float = 7.25  # half the field of view, across
+    half_el_deg: float = 8.1  # half the field of view, up and down
+    n_lasers: int = 6  # beams fired together, stacked in elevation
+    laser_step_deg: float = 0.33  # between neighbouring beams
     min_range_m: float = 3.0
     range_sigma_m: float = 0.02
     sigma_ref_signal: float = 1.29e-5  # signal of a 10 % target at 70 m: noise grows below it

@@ -44,13 +44,12 @@ class VZ2000Model:
 
 @dataclass(frozen=True)
 class TlsScan:
-    """Points of one scan: xyz (N, 3) float64 metres in the scanner's frame, amplitude and
-    reflectance (N,) float32 dB, gps_time (N,) float64 LAS adjusted standard GPS seconds."""
+    """Points of one scan."""
 
-    xyz: np.ndarray
-    amplitude: np.ndarray
-    reflectance: np.ndarray
-    gps_time: np.ndarray
+    xyz: np.ndarray  # (N, 3) float64, metres, the scanner's frame
+    amplitude: np.ndarray  # (N,) float32, dB
+    reflectance: np.ndarray  # (N,) float32, dB
+    gps_time: np.ndarray  # (N,) float64, LAS adjusted standard GPS seconds
 
     def __len__(self) -> int:
         return len(self.xyz)

@@ -120,6 +120,13 @@ def consume(reader) -> int:
     return n
 
 
+def written(tmp_path_factory, name: str, data: bytes) -> Path:
+    """`data` as a file of this name in the session's temporary folder (each case rewrites it)."""
+    path = tmp_path_factory.getbasetemp() / name
+    path.write_bytes(data)
+    return path
+
+
 def read_both_modes(path: Path, open_reader) -> None:
     """Strict: a result or a LeadError. Lenient: if it opens, reading never raises."""
     with bounded():
@@ -155,8 +162,7 @@ def test_fuzz_decode_datagrams(picks, data):
 @fuzz(400)
 @given(mutated(PCAP))
 def test_fuzz_pcap(tmp_path_factory, data):
-    path = tmp_path_factory.getbasetemp() / "fuzz.pcap"
-    path.write_bytes(data)
+    path = written(tmp_path_factory, "fuzz.pcap", data)
     read_both_modes(path, lambda p, strict: PcapReader(p, strict=strict, block_size=4096))
     read_both_modes(path, lambda p, strict: PcapReader(p, strict=strict, port=56001))
 
@@ -164,16 +170,14 @@ def test_fuzz_pcap(tmp_path_factory, data):
 @fuzz(400)
 @given(mutated(PCAPNG))
 def test_fuzz_pcapng(tmp_path_factory, data):
-    path = tmp_path_factory.getbasetemp() / "fuzz.pcapng"
-    path.write_bytes(data)
+    path = written(tmp_path_factory, "fuzz.pcapng", data)
     read_both_modes(path, lambda p, strict: PcapReader(p, strict=strict, block_size=4096))
 
 
 @fuzz(600)
 @given(mutated(LVX))
 def test_fuzz_lvx(tmp_path_factory, data):
-    path = tmp_path_factory.getbasetemp() / "fuzz.lvx"
-    path.write_bytes(data)
+    path = written(tmp_path_factory, "fuzz.lvx", data)
     read_both_modes(path, lambda p, strict: LvxReader(p, strict=strict))
     read_both_modes(path, lambda p, strict: LvxReader(p, strict=strict, batch_bytes=1))
     with bounded():
@@ -188,8 +192,7 @@ def test_fuzz_lvx(tmp_path_factory, data):
 @fuzz(300)
 @given(st.one_of(st.binary(max_size=200), mutated(LVX[:200]), mutated(PCAP[:300])))
 def test_fuzz_open_recording(tmp_path_factory, data):
-    path = tmp_path_factory.getbasetemp() / "fuzz.bin"
-    path.write_bytes(data)
+    path = written(tmp_path_factory, "fuzz.bin", data)
     with bounded():
         for strict in (True, False):
             try:

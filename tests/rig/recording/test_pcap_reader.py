@@ -91,6 +91,15 @@ def test_vlan_tags(tmp_path, vlan):
     assert got == payloads
 
 
+def strict_raises_lenient_counts(path, message: str):
+    """Strict reading stops with a FormatError matching `message`; lenient reading goes on.
+    Returns (the lenient reader, the payloads it read)."""
+    with pytest.raises(FormatError, match=message):
+        read_all(path)
+    reader, got, _, _, _ = read_all(path, strict=False)
+    return reader, got
+
+
 def mixed_traffic():
     """Livox datagrams among traffic that must be skipped, with the expected skip counts."""
     pts = make_packets(2, 3, seed=1).payloads()
@@ -195,11 +204,8 @@ def test_snaplen_truncated_livox_datagram(tmp_path):
     records += pcap_record(stamps[1], frame, caplen=200, origlen=len(frame))
     records += pcap_record(stamps[2], udp_frame(payloads[2]))
     path = write(tmp_path, "s.pcap", pcap_file([]) + records)
-    with pytest.raises(
-        FormatError, match=r"UDP datagram of \d+ bytes is cut at 200 captured bytes"
-    ):
-        read_all(path)
-    reader, got, _, _, _ = read_all(path, strict=False)
+    message = r"UDP datagram of \d+ bytes is cut at 200 captured bytes"
+    reader, got = strict_raises_lenient_counts(path, message)
     assert got == [payloads[0], payloads[2]] and reader.bad == {"snaplen": 1}
 
 
@@ -222,9 +228,7 @@ def test_caplen_above_origlen_is_a_bad_record(tmp_path):
     records = pcap_record(stamps[0], frame, origlen=len(frame) - 1)
     records += pcap_record(stamps[1], udp_frame(payloads[1]))
     path = write(tmp_path, "o.pcap", pcap_file([]) + records)
-    with pytest.raises(FormatError, match="captures 1404 bytes of a 1403-byte packet"):
-        read_all(path)
-    reader, got, _, _, _ = read_all(path, strict=False)
+    reader, got = strict_raises_lenient_counts(path, "captures 1404 bytes of a 1403-byte packet")
     assert got == payloads[1:2] and reader.bad == {"record": 1}
 
 
@@ -235,9 +239,7 @@ def test_inconsistent_udp_length(tmp_path):
         (stamps[1], udp_frame(payloads[1])),
     ]
     path = write(tmp_path, "u.pcap", pcap_file(frames))
-    with pytest.raises(FormatError, match="malformed frame: inconsistent UDP length"):
-        read_all(path)
-    reader, got, _, _, _ = read_all(path, strict=False)
+    reader, got = strict_raises_lenient_counts(path, "malformed frame: inconsistent UDP length")
     assert got == payloads[1:2] and reader.bad == {"malformed": 1}
 
 
@@ -290,9 +292,9 @@ def test_a_huge_snaplen_and_caplen_do_not_allocate(tmp_path):
     struct.pack_into("<I", bad, 24 + 8, 0x0FFFFFF0)  # captured length of the first record
     path = write(tmp_path, "big.pcap", bytes(bad))
     tracemalloc.start()
-    with pytest.raises(FormatError, match="captured length 268435440, expected at most 16777216"):
-        read_all(path)
-    reader, got, _, _, _ = read_all(path, strict=False)
+    reader, got = strict_raises_lenient_counts(
+        path, "captured length 268435440, expected at most 16777216"
+    )
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     assert got == [] and reader.bad == {"record": 1}
