@@ -8,10 +8,9 @@ imports happen inside the commands so that `--help` is instant.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -192,16 +191,12 @@ class _RecordDisplay:
         code = lidar.info.broadcast_code or "(no code)"
         self.console.print(f"found LiDAR {code} at {lidar.ip}:{lidar.port}")
 
-    @contextlib.contextmanager
-    def recording(self) -> Iterator[None]:
+    def recording(self) -> Live:
+        """The live line, shown while the receiving loop runs (a transient rich Live)."""
         from rich.live import Live
 
-        with Live(console=self.console, refresh_per_second=4, transient=True) as live:
-            self._live = live
-            try:
-                yield
-            finally:
-                self._live = None
+        self._live = Live(console=self.console, refresh_per_second=4, transient=True)
+        return self._live
 
     def status(self, status: RecordStatus) -> None:
         if self._live is not None:

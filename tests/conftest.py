@@ -539,7 +539,7 @@ def frames_by_stamp(stamps_ns: np.ndarray, frame_ns: int = 50_000_000) -> list[l
 
 def real_datagrams() -> list[tuple[int, int, int, bytes]]:
     """(capture ns, UDP source port, destination port, payload) of every frame of the real capture,
-    parsed with dpkt's Ethernet/IP/UDP classes: an oracle independent of rig.pcap."""
+    parsed with dpkt's Ethernet/IP/UDP classes: an oracle independent of rig.recording.PcapReader."""
     import dpkt
 
     out = []
