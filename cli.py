@@ -272,8 +272,8 @@ def _recording_args(parser: argparse.ArgumentParser) -> None:
 
 
 class _LazyVersion(argparse.Action):
-    """--version that looks the version up only when asked: importlib.metadata costs ~30 ms of
-    start-up, a measurable share of lead-inspect's budget."""
+    """--version that looks the version up only when asked: importlib.metadata is a measurable
+    share of lead-inspect's start-up."""
 
     def __init__(self, option_strings, dest=argparse.SUPPRESS, **kwargs) -> None:
         kwargs.setdefault("help", "show the version and exit")

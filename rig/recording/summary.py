@@ -89,7 +89,7 @@ class Summary:
         self.tags += tag_counts(pts.tag)
         if n_valid < n:
             self.tags -= np.bincount(pts.tag[~valid], minlength=256)
-        # Contiguous x, y, z rows reduce several times faster than strided columns. No-return
+        # Contiguous x, y, z rows reduce faster than strided columns. No-return
         # slots are (0, 0, 0): they add nothing to the sums, and as NaN the fmin / fmax
         # reductions skip them (masked `where=` reductions are slow).
         c = np.ascontiguousarray(pts.xyz.T)
