@@ -12,14 +12,17 @@ follow at the sensor's point interval, and all returns of a multi-return sample 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 
 from rig.errors import PacketError
 from rig.timebase import gps_stamp_to_ns, gps_stamp_valid
 
+DEVICE_TYPE_TELE15 = 2  # the Tele-15's SDK-1 device type (discovery broadcasts, LVX device infos)
 HEADER_SIZE = 18
 PROTOCOL_VERSION = 5
 
@@ -164,22 +167,14 @@ MAX_PAYLOAD_SIZE = int(PAYLOAD_SIZE_BY_TYPE.max())
 
 @dataclass(frozen=True)
 class LidarPoints:
-    """Decoded returns, one row per point slot (no-return slots included, flagged by `valid`).
+    """Decoded returns, one row per point slot (no-return slots included, flagged by `valid`)."""
 
-    xyz: (N, 3) float32, metres, LiDAR frame; (0, 0, 0) where there was no return.
-    reflectivity: (N,) uint8, 0-150 diffuse 0-100 %, 151-255 retro-reflectors.
-    tag: (N,) uint8, raw tag byte (0 for data types 0/1 that carry none).
-    return_index: (N,) uint8, position of the return within its sample (0, 1, 2 for triple).
-    timestamp_ns: (N,) int64, time of the firing.
-    valid: (N,) bool, False for no-return slots.
-    """
-
-    xyz: np.ndarray
-    reflectivity: np.ndarray
-    tag: np.ndarray
-    return_index: np.ndarray
-    timestamp_ns: np.ndarray
-    valid: np.ndarray
+    xyz: np.ndarray  # (N, 3) float32, metres, LiDAR frame; (0, 0, 0) where there was no return
+    reflectivity: np.ndarray  # (N,) uint8, 0-150 diffuse 0-100 %, 151-255 retro-reflectors
+    tag: np.ndarray  # (N,) uint8, the raw tag byte (0 for data types 0/1 that carry none)
+    return_index: np.ndarray  # (N,) uint8, the return's place in its sample (0, 1, 2 for triple)
+    timestamp_ns: np.ndarray  # (N,) int64, time of the firing
+    valid: np.ndarray  # (N,) bool, False for no-return slots
 
     def __len__(self) -> int:
         return len(self.timestamp_ns)
@@ -199,14 +194,15 @@ class LidarPoints:
         """Tag bits 1-0, noise judged by position: 0 normal, 1 high, 2 moderate, 3 low confidence."""
         return self.tag & 3
 
-    def select(self, mask: np.ndarray) -> LidarPoints:
+    def select(self, index: np.ndarray | slice) -> LidarPoints:
+        """The points at `index` (a boolean mask, indices or a slice)."""
         return LidarPoints(
-            self.xyz[mask],
-            self.reflectivity[mask],
-            self.tag[mask],
-            self.return_index[mask],
-            self.timestamp_ns[mask],
-            self.valid[mask],
+            self.xyz[index],
+            self.reflectivity[index],
+            self.tag[index],
+            self.return_index[index],
+            self.timestamp_ns[index],
+            self.valid[index],
         )
 
     @staticmethod
@@ -243,6 +239,10 @@ class ImuSamples:
 
     def __len__(self) -> int:
         return len(self.timestamp_ns)
+
+    def select(self, index: np.ndarray | slice) -> ImuSamples:
+        """The samples at `index` (a boolean mask, indices or a slice)."""
+        return ImuSamples(self.timestamp_ns[index], self.gyro[index], self.acc[index])
 
     @staticmethod
     def empty() -> ImuSamples:
@@ -492,13 +492,15 @@ def _strided(rows: np.ndarray, info: DataTypeInfo, name: str, shape_tail: tuple 
     """A per-return field of every point as a strided view (n_packets, samples, returns, *tail).
 
     Views straight into the datagram rows, so the conversions below make one pass each."""
-    sample = info.sample_dtype
+    fields = _fields(info.sample_dtype)
     if info.returns == 1:
-        base, ret_stride = sample.fields[name][1], 0
+        base, ret_stride = fields[name][1], 0
+        dtype = np.dtype(fields[name][0])
     else:
-        ret = sample.fields["ret"][0].base
-        base, ret_stride = sample.fields["ret"][1] + ret.fields[name][1], ret.itemsize
-    dtype = np.dtype(sample.fields[name][0] if info.returns == 1 else ret.fields[name][0])
+        ret = fields["ret"][0].base
+        ret_fields = _fields(ret)
+        base, ret_stride = fields["ret"][1] + ret_fields[name][1], ret.itemsize
+        dtype = np.dtype(ret_fields[name][0])
     if shape_tail:
         dtype = np.dtype("<i4")
     return np.ndarray(
@@ -510,13 +512,21 @@ def _strided(rows: np.ndarray, info: DataTypeInfo, name: str, shape_tail: tuple 
     )
 
 
+def _fields(dtype: np.dtype) -> Mapping[str, tuple[Any, ...]]:
+    """The fields of a structured dtype: name -> (dtype, offset[, title])."""
+    fields = dtype.fields
+    if fields is None:
+        raise PacketError(f"expected a structured dtype, got {dtype}")
+    return fields
+
+
 def _angle(rows: np.ndarray, info: DataTypeInfo, name: str) -> np.ndarray:
     """Shared zenith/azimuth of each sample, radians, (n_packets, samples, 1)."""
     raw = np.ndarray(
         shape=(rows.shape[0], info.samples, 1),
         dtype="<u2",
         buffer=rows,
-        offset=HEADER_SIZE + info.sample_dtype.fields[name][1],
+        offset=HEADER_SIZE + _fields(info.sample_dtype)[name][1],
         strides=(info.payload_size, info.sample_size, 0),
     )
     return raw.astype(np.float32) * np.float32(np.pi / 18000.0)
@@ -527,16 +537,17 @@ def _decode_points(
 ) -> LidarPoints:
     """rows: (n_packets,) void records of one data type, contiguous."""
     n, s, r = rows.shape[0], info.samples, info.returns
+    xyz: np.ndarray
     if info.spherical:
         depth_mm = _strided(rows, info, "depth")
         depth = depth_mm.astype(np.float32) * np.float32(1e-3)
         theta, phi = _angle(rows, info, "theta"), _angle(rows, info, "phi")
         sin_t = np.sin(theta)
-        xyz = np.empty((n, s, r, 3), np.float32)
-        np.multiply(depth, sin_t * np.cos(phi), out=xyz[..., 0])
-        np.multiply(depth, sin_t * np.sin(phi), out=xyz[..., 1])
-        np.multiply(depth, np.cos(theta), out=xyz[..., 2])
-        xyz = xyz.reshape(-1, 3)
+        grid = np.empty((n, s, r, 3), np.float32)
+        np.multiply(depth, sin_t * np.cos(phi), out=grid[..., 0])
+        np.multiply(depth, sin_t * np.sin(phi), out=grid[..., 1])
+        np.multiply(depth, np.cos(theta), out=grid[..., 2])
+        xyz = grid.reshape(-1, 3)
         valid = (depth_mm != 0).reshape(-1)
         xyz[~valid] = 0.0
     else:

@@ -51,7 +51,8 @@ class PartBuilder:
         self._n = 0
 
     def new_object(self, tint=(1.0, 1.0, 1.0), variant: int = 0) -> int:
-        self._tints.append(tuple(float(c) for c in tint))
+        r, g, b = (float(c) for c in tint)
+        self._tints.append((r, g, b))
         self._variants.append(int(variant))
         return len(self._tints) - 1
 
@@ -155,8 +156,8 @@ class CarShape:
 
     length: float = 4.4
     width: float = 1.8
-    body_top: float = 0.95
-    roof: float = 1.45
+    body_top: float = 0.95  # height of the body box's top, above the road
+    roof: float = 1.45  # height of the cabin's roof
     wheel_r: float = 0.32
 
     @staticmethod

@@ -12,6 +12,7 @@ interrupted run leaves nothing partial behind.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import os
 import shutil
@@ -39,8 +40,15 @@ from rig.files import TEMP_MARK, OutputFile, replace_folder, temp_path
 from rig.frames import write_frames
 from rig.geometry import invert, make_T, random_perturbation
 from rig.livox import TimestampType
-from rig.lvx import DEVICE_TYPE_TELE15, LvxDevice, LvxWriter
-from rig.pcap import LIVOX_DATA_PORT, LIVOX_IMU_SOURCE_PORT, LIVOX_POINT_SOURCE_PORT, PcapWriter
+from rig.recording import (
+    DEVICE_TYPE_TELE15,
+    LIVOX_DATA_PORT,
+    LIVOX_IMU_SOURCE_PORT,
+    LIVOX_POINT_SOURCE_PORT,
+    LvxDevice,
+    LvxWriter,
+    PcapWriter,
+)
 from rig.sim import camera as simcam
 from rig.sim import tele15, vz2000
 from rig.sim.nmea import GeoOrigin, rmc_log
@@ -59,7 +67,7 @@ from rig.sim.truth import (
     write_trajectory,
 )
 
-Progress = Callable[[str, int, int], None]  # (stage, done, total)
+SimulateCallback = Callable[[str, int, int], None]  # (stage, done, total)
 
 FULL_WIDTH, FULL_HEIGHT = 1536, 1024
 HFOV_DEG = 41.3
@@ -68,14 +76,19 @@ LIDAR_IP, HOST_IP = "192.168.1.112", "192.168.1.50"
 BROADCAST_CODE = "0TFDG3U99101431"  # a made-up Tele-15 serial + suffix 1
 FORMATS = ("pcap", "lvx")
 WINDOW_MARGIN_NS = 100_000_000  # rig.yaml's windows sit this far inside the exact stops
+LIDAR_CHUNK_S = 0.25  # LiDAR rays cast per batch (memory vs. overhead)
 
 
 @dataclass(frozen=True)
 class StageStats:
+    """One step of a simulation: what it made (`items` of `unit`) in `seconds` of wall-clock time
+    and `cpu_seconds` of the process's CPU time (every thread)."""
+
     name: str
     seconds: float
     items: int
     unit: str
+    cpu_seconds: float = 0.0
 
     @property
     def rate(self) -> float:
@@ -107,7 +120,7 @@ def simulate(
     bayer: str | None = None,
     time_sync: str = "ptp",
     force: bool = False,
-    progress: Progress | None = None,
+    progress: SimulateCallback | None = None,
 ) -> SimulationResult:
     """Simulate a capture into `out_dir` (which must be absent or empty unless `force`).
 
@@ -239,14 +252,14 @@ class World:
 
 def build_world(p: Preset, seed: int) -> World:
     """Street, drive, mounting and traffic of a seed (no files)."""
-    stations_x = tuple(p.lead_in_m + k * p.station_gap_m for k in range(p.n_stations))
+    stations_x = tuple(k * p.station_gap_m for k in range(p.n_stations))
     scene = build_street(rng_for(seed, "scene"), p.street_length_m, stations_x)
     traj = plan_drive(
         rng_for(seed, "trajectory"),
         start_time_ns(seed),
-        lead_in_m=p.lead_in_m,
+        lead_in_m=0.0,
         station_gap_m=p.station_gap_m,
-        lead_out_m=p.lead_out_m,
+        lead_out_m=0.0,
         n_stations=p.n_stations,
         dwell_s=p.dwell_s,
         cruise_mps=p.cruise_mps,
@@ -271,40 +284,36 @@ def _write_lidar(root: Path, w: World, p: Preset, seed: int, formats, time_sync,
         power_on_ns=w.traj.t0_ns - int(rng.integers(60, 600)) * 1_000_000_000,
         timestamp_type=int(ts_type),
         seed=seed,
-        chunk_packets=max(50, int(p.chunk_s * 1e9 / tele15.PACKET_INTERVAL_NS)),
+        chunk_packets=max(50, int(LIDAR_CHUNK_S * 1e9 / tele15.PACKET_INTERVAL_NS)),
     )
     (root / "lidar").mkdir(exist_ok=True)
-    writers: dict[str, object] = {}
     net = rng_for(seed, "network")
     total = tele15.n_packets(setup)
     counts = {"lidar_packets": 0, "imu_packets": 0, "lidar_returns": 0}
-    try:
+    # Every writer commits when the stream is complete; an exception aborts them all.
+    with contextlib.ExitStack() as files:
+        pcap: PcapWriter | None = None
+        lvx: LvxWriter | None = None
         if "pcap" in formats:
-            writers["pcap"] = PcapWriter(root / LAYOUT["lidar_pcap"])
+            pcap = files.enter_context(PcapWriter(root / LAYOUT["lidar_pcap"]))
         if "lvx" in formats:
             device = LvxDevice(broadcast_code=BROADCAST_CODE, device_type=DEVICE_TYPE_TELE15)
-            writers["lvx"] = LvxWriter(root / LAYOUT["lidar_lvx"], devices=[device])
+            lvx = files.enter_context(LvxWriter(root / LAYOUT["lidar_lvx"], devices=[device]))
         done = 0
         for chunk in tele15.stream(setup, w.caster, w.scene, w.traj, rng):
             buf, offsets, lengths, capture_ns, ports = _interleave(chunk, net)
-            if "pcap" in writers:
-                writers["pcap"].write_datagrams(
+            if pcap is not None:
+                pcap.write_datagrams(
                     buf, offsets, lengths, capture_ns, (LIDAR_IP, LIVOX_POINT_SOURCE_PORT),
                     (HOST_IP, LIVOX_DATA_PORT), src_ports=ports,
                 )  # fmt: skip
-            if "lvx" in writers:
-                writers["lvx"].write_datagrams(buf, offsets, lengths, 0)
+            if lvx is not None:
+                lvx.write_datagrams(buf, offsets, lengths, 0)
             done += len(chunk.point_rows)
             counts["lidar_packets"] += len(chunk.point_rows)
             counts["imu_packets"] += len(chunk.imu_rows)
             counts["lidar_returns"] += chunk.n_returns
             progress("lidar", done, total)
-        for wr in writers.values():
-            wr.close()
-    except BaseException:
-        for wr in writers.values():
-            wr.abort()
-        raise
     counts["lidar_points"] = counts["lidar_packets"] * tele15.POINTS_PER_PACKET
     return counts
 
@@ -387,7 +396,6 @@ def _write_camera(root, w: World, p: Preset, seed, intr, stations, bayer, progre
                 T_wc,
                 int(t),
                 rng_for(seed, "camera", i + 1),
-                shadows=p.shadows,
             )
             stem = f"frame_{i:06d}"
             at = [s for s in stations if s.window_ns[0] <= t <= s.window_ns[1]]
@@ -441,9 +449,10 @@ def _simulate_into(root: Path, p: Preset, seed: int, formats, bayer, time_sync, 
     counts: dict[str, int] = {}
 
     def timed(name: str, unit: str, fn):
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         result, items = fn()
-        stages.append(StageStats(name, time.perf_counter() - t0, int(items), unit))
+        wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+        stages.append(StageStats(name, wall, int(items), unit, cpu))
         return result
 
     def scene_stage():

@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.control import (
-    DEVICE_TYPE_TELE15,
+from rig.errors import ControlError, FormatError
+from rig.live.protocol import (
     DISCONNECT,
     HANDSHAKE,
     HEARTBEAT,
@@ -52,14 +52,15 @@ from rig.control import (
     generic_ack_frame,
     heartbeat_ack_frame,
 )
-from rig.errors import ControlError, FormatError
 from rig.livox import (
+    DEVICE_TYPE_TELE15,
     HEADER_DTYPE,
     HEADER_SIZE,
     LidarStatus,
     TimestampType,
     stamps_to_ns,
 )
+from rig.recording import PcapReader
 from rig.timebase import ns_to_gps_stamp
 
 TELE15_PACKET_SPACING_NS = 96 * 4_160  # median spacing of the real capture's point packets
@@ -108,10 +109,8 @@ class ReplayPackets:
 
     @staticmethod
     def from_capture(path: str | os.PathLike, *, port: int | None = None) -> ReplayPackets:
-        """The Livox datagrams of a pcap/pcapng capture (read with `rig.pcap.PcapReader`) at their
+        """The Livox datagrams of a pcap/pcapng capture (read with `rig.recording.PcapReader`) at their
         capture spacing. port: keep only datagrams to this UDP port (None: every Livox datagram)."""
-        from rig.pcap import PcapReader
-
         payloads: list[bytes] = []
         stamps: list[np.ndarray] = []
         for chunk in PcapReader(path, port=port).datagram_chunks():
@@ -231,7 +230,7 @@ class FakeTele15:
     def __enter__(self) -> FakeTele15:
         return self.start()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
     @property
