@@ -1105,7 +1105,7 @@ def calibrate_main(argv: Sequence[str] | None = None) -> int:
 
 
 def _calibrate_config(path):
-    from dataset.calibrate import config_from_dict
+    from dataset.calibration import config_from_dict
     from dataset.errors import CalibrationFileError
 
     if path is None:
@@ -1116,7 +1116,7 @@ def _calibrate_config(path):
 def _calibrate(args: argparse.Namespace) -> int:
     import yaml
 
-    from dataset.calibrate import calibrate, config_dict, summary, write_outputs
+    from dataset.calibration import calibrate, config_dict, summary, write_outputs
 
     cfg = _calibrate_config(args.config)
     if args.dump_config:

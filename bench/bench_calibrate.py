@@ -56,7 +56,7 @@ class Station:
 
 
 def simulated_stations(seeds, preset_name: str, out: Path) -> list[Station]:
-    from dataset.accumulate import AccumulateConfig, accumulate, collect
+    from dataset.calibration import AccumulateConfig, accumulate, collect
     from dataset.tls import read_tls
     from rig.capture import open_capture
     from rig.recording import open_recording
@@ -106,7 +106,7 @@ def plain_icp(mems: np.ndarray, tls: np.ndarray, T_lidar_tls_init: np.ndarray) -
 
 
 def ours(mems, tls, T_lidar_tls_init):
-    from dataset.registration import align
+    from dataset.calibration import align
 
     a = align(mems, tls, T_lidar_tls_init)
     return a.T_lidar_tls, a

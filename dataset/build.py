@@ -50,14 +50,14 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from dataset import kitti as kt
 from dataset import render as rd
 from dataset import store
+from dataset.calibration import calibration_file
+from dataset.calibration.calibration_file import CALIBRATION_FILE, CalibrationFile
 from dataset.errors import DatasetError
 from rig.camera import Intrinsics
 from rig.errors import LeadError
 from rig.files import atomic_write, remove_stale_temporaries
 from rig.geometry import invert, transform_points
 from rig.timebase import adjusted_gps_to_unix_ns
-
-CALIBRATION_FILE = "calibration.yaml"
 
 
 class BuildError(DatasetError):
@@ -164,43 +164,10 @@ class BuildConfig(_Strict):
 # --- calibration of a capture ------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class StationCalibration:
-    """A station as calibrated: `T_lidar_tls` (4, 4) maps its scan into the LiDAR frame."""
-
-    name: str
-    T_lidar_tls: np.ndarray
-    accepted: bool
-    verdict: str = ""
-
-
-@dataclass(frozen=True)
-class CaptureCalibration:
-    """What a build takes from `lead-calibrate`: the camera, `T_cam_lidar` (4, 4) and the
-    stations."""
-
-    intrinsics: Intrinsics
-    T_cam_lidar: np.ndarray
-    stations: dict[str, StationCalibration]
-
-
-def load_calibration(capture_root: Path) -> CaptureCalibration | None:
-    """CAPTURE/calibration.yaml (lead-calibrate's output) as a CaptureCalibration, or None when
-    the capture has none. The file's schema belongs to `dataset.calibrate`, which provides the
-    reader `capture_calibration(path) -> CaptureCalibration`."""
+def load_calibration(capture_root: Path) -> CalibrationFile | None:
+    """CAPTURE/calibration.yaml (lead-calibrate's output), or None when the capture has none."""
     path = Path(capture_root) / CALIBRATION_FILE
-    if not path.is_file():
-        return None
-    try:
-        from dataset import calibrate
-    except ImportError as err:
-        raise BuildError(f"{path}: dataset.calibrate is not available to read it ({err})") from None
-    reader = getattr(calibrate, "capture_calibration", None)
-    if reader is None:
-        raise BuildError(
-            f"{path}: dataset.calibrate has no capture_calibration(path) to read it with"
-        )
-    return reader(path)
+    return calibration_file.load(path) if path.is_file() else None
 
 
 # --- tasks -------------------------------------------------------------------------------------
@@ -816,7 +783,7 @@ def plan_kitti(root: str | Path, cfg: BuildConfig) -> Plan:
 def plan_capture(
     capture_dir: str | Path,
     cfg: BuildConfig,
-    calibration: CaptureCalibration | None = None,
+    calibration: CalibrationFile | None = None,
     *,
     skip: Callable[[str], bool] = lambda _id: False,
 ) -> Plan:
@@ -834,9 +801,10 @@ def plan_capture(
     notes: list[str] = []
     if calib is None:
         notes.append(f"{name}: no {CALIBRATION_FILE}: rig.yaml's calibration, no test samples")
-        intr, T_cl, stations = cap.intrinsics, cap.T_cam_lidar, {}
+        intr, T_cl = cap.intrinsics, cap.T_cam_lidar
+        entries, accepted = {}, {}
     else:
-        intr, T_cl, stations = calib.intrinsics, calib.T_cam_lidar, calib.stations
+        (intr, T_cl), entries, accepted = calib.camera(), calib.stations, calib.accepted_stations()
     raw_intr = intr
     if cfg.undistort and intr.dist:
         from rig.camera import undistorted_intrinsics
@@ -850,16 +818,16 @@ def plan_capture(
     for spec in cap.rig.stations:
         inside = (lidar_t >= spec.window_ns[0]) & (lidar_t <= spec.window_ns[1])
         in_window |= inside
-        st = stations.get(spec.name)
-        if st is None:
+        entry = entries.get(spec.name)
+        if entry is None:
             if calib is not None:
                 notes.append(f"{name}: station {spec.name} not in the calibration: no test samples")
             continue
-        if not st.accepted:
-            notes.append(f"{name}: station {spec.name} rejected by calibration ({st.verdict})")
+        if spec.name not in accepted:
+            notes.append(f"{name}: station {spec.name} rejected by calibration ({entry.reason})")
             continue
         ref = StationRef(
-            spec.name, str(cap.scan_path(spec.name)), np.asarray(st.T_lidar_tls), st.verdict,
+            spec.name, str(cap.scan_path(spec.name)), accepted[spec.name], entry.verdict,
             tuple(str(frames.frame(int(i)).path) for i in np.flatnonzero(inside)),
             tuple(int(t) for t in lidar_t[inside]), frames.bayer,
         )  # fmt: skip
@@ -1247,12 +1215,12 @@ def build_dataset(
     captures: Sequence[str | Path] = (),
     kitti: str | Path | None = None,
     cfg: BuildConfig | None = None,
-    calibrations: dict[str, CaptureCalibration] | None = None,
+    calibrations: dict[str, CalibrationFile] | None = None,
     progress: Progress | None = None,
 ) -> BuildSummary:
     """Build (or resume) the dataset in `out` from rig captures and/or a KITTI raw tree.
 
-    calibrations: {capture folder: CaptureCalibration} to use instead of the captures'
+    calibrations: {capture folder: CalibrationFile} to use instead of the captures'
     calibration.yaml (tests, or a calibration kept elsewhere). progress(stage, done, total,
     result) is called as samples finish ("build") and for the final steps ("finish").
     """

@@ -14,10 +14,10 @@ import pytest
 import yaml
 
 from cli import calibrate_main
-from dataset import calibration_file as cf
+from dataset.calibration import calibration_file as cf
 from rig.geometry import rotation_angle_deg, translation_error_m
 from rig.sim import load_truth
-from tests.dataset.sim_fixture import calib_capture, fresh_copy
+from tests.dataset.calibration.sim_fixture import calib_capture, fresh_copy
 
 
 @pytest.fixture(scope="module")

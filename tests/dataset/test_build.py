@@ -216,18 +216,22 @@ def tiny_capture(tmp_path_factory):
 
 
 def _truth_calibration(capture: Path):
-    import yaml
+    """The simulator's exact poses as a calibration: only what the builder reads (the camera,
+    the stations' verdicts and transforms), as a calibration kept elsewhere would give it."""
+    from dataset.calibration.calibration_file import CalibrationFile, StationEntry
+    from rig.capture import IntrinsicsSpec, open_capture
+    from rig.sim import load_truth
 
-    from dataset.build import CaptureCalibration, StationCalibration
-    from rig.capture import open_capture
-
-    truth = yaml.safe_load((capture / "truth" / "truth.yaml").read_text())
+    truth = load_truth(capture)
     stations = {
-        s["name"]: StationCalibration(s["name"], np.array(s["T_lidar_tls"]), True, "exact")
-        for s in truth["stations"]
+        s.name: StationEntry.model_construct(
+            verdict="accepted", reason="exact", T_lidar_tls=s.T_lidar_tls
+        )
+        for s in truth.stations
     }
-    calib = CaptureCalibration(
-        open_capture(capture).intrinsics, np.array(truth["T_cam_lidar"]), stations
+    intrinsics = IntrinsicsSpec.from_intrinsics(open_capture(capture).intrinsics)
+    calib = CalibrationFile.model_construct(
+        intrinsics=intrinsics, T_cam_lidar=truth.T_cam_lidar, stations=stations
     )
     return calib, truth
 
@@ -240,7 +244,7 @@ def test_simulated_capture_builds_train_and_test_samples(tiny_capture, tmp_path)
     ds = tmp_path / "ds"
     s = build_dataset(ds, captures=[str(tiny_capture)], cfg=_cfg(kitti=KittiConfig(), undistort=False),
                       calibrations={str(tiny_capture): calib})  # fmt: skip
-    station_frames = {f for st in truth["stations"] for f in st["frames"]}
+    station_frames = {f for st in truth.stations for f in st.frames}
     n_frames = len(list((tiny_capture / "camera").glob("*.png")))
     assert s.failed == 0
     assert s.splits["test"] == len(station_frames)
@@ -325,16 +329,17 @@ def test_simulated_capture_builds_train_and_test_samples(tiny_capture, tmp_path)
 
 @pytest.mark.slow
 def test_stations_without_an_accepted_calibration_give_no_test_samples(tiny_capture):
-    from dataset.build import StationCalibration, plan_capture
+    from dataset.build import plan_capture
+    from dataset.calibration.calibration_file import StationEntry
 
     plan = plan_capture(tiny_capture, BuildConfig())
     assert any("no calibration.yaml" in n for n in plan.notes)
     assert plan.ids and not any("ScanPos" in i for i in plan.ids)
     calib, truth = _truth_calibration(tiny_capture)
-    first, second = (s["name"] for s in truth["stations"])
-    rejected = dict(calib.stations)
-    rejected[first] = StationCalibration(first, rejected[first].T_lidar_tls, False, "fitness 0.2")
-    calib = type(calib)(calib.intrinsics, calib.T_cam_lidar, rejected)
+    first, second = (s.name for s in truth.stations)
+    stations = dict(calib.stations)
+    stations[first] = StationEntry.model_construct(verdict="rejected", reason="fitness 0.2")
+    calib = calib.model_copy(update={"stations": stations})
     plan = plan_capture(tiny_capture, BuildConfig(), calib)
     assert any(f"{first} rejected by calibration (fitness 0.2)" in n for n in plan.notes)
     tests = [i for i in plan.ids if "ScanPos" in i]

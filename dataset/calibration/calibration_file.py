@@ -1,5 +1,7 @@
-"""`CAPTURE/calibration.yaml`, the output of `lead-calibrate`: its strict schema, its writer
-(atomic: a temporary file renamed at the end) and its reader.
+"""`CAPTURE/calibration.yaml`, the output of `lead-calibrate` and what `lead-build-dataset`
+reads: its strict schema (`CalibrationFile`, whose `camera()` and `accepted_stations()` give
+the builder its camera and station poses), its writer (atomic: a temporary file renamed at
+the end) and its reader.
 
     version: 1
     capture: <folder name>
@@ -26,17 +28,19 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from dataset.errors import CalibrationFileError
+from rig.camera import Intrinsics
 from rig.capture import IntrinsicsSpec, Matrix4, Name
 from rig.files import OutputFile
 from rig.settings import dump_yaml, parse_yaml, read_yaml, validate
 
 CALIBRATION_FILE = "calibration.yaml"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION: Literal[1] = 1
 
 Vector3 = list[float]
 
@@ -46,7 +50,8 @@ class _Strict(BaseModel):
 
 
 class QualityEntry(_Strict):
-    """The figures of `dataset.registration.Quality` (lengths in metres, angles in degrees)."""
+    """The figures of `dataset.calibration.quality.Quality` (lengths in metres, angles in
+    degrees)."""
 
     fitness: float
     inlier_rmse_m: float | None  # None: no correspondence at all
@@ -111,12 +116,30 @@ class CalibrationFile(_Strict):
     T_cam_lidar: Matrix4
     extrinsic_refinement: RefinementEntry | None = None
     stations: dict[Name, StationEntry]
-    config: dict
+    config: dict[str, Any]
+
+    def camera(self) -> tuple[Intrinsics, np.ndarray]:
+        """The camera as calibrated: its intrinsics and `T_cam_lidar` (4, 4) float64."""
+        return self.intrinsics.to_intrinsics(), np.array(self.T_cam_lidar, np.float64)
+
+    def accepted_stations(self) -> dict[str, np.ndarray]:
+        """`T_lidar_tls` (4, 4) float64 of each accepted station, by name (a rejected station
+        has no transform)."""
+        return {
+            name: np.array(entry.T_lidar_tls, np.float64)
+            for name, entry in self.stations.items()
+            if entry.T_lidar_tls is not None
+        }
+
+
+_HEADER = (
+    "# lead-calibrate output (schema version 1): see dataset/calibration/calibration_file.py\n"
+)
 
 
 def dump(calibration: CalibrationFile) -> str:
-    body = dump_yaml(calibration.model_dump(mode="python"))
-    return "# lead-calibrate output (schema version 1): see dataset/calibration_file.py\n" + body
+    """The YAML text of a calibration (a header comment, then its keys in schema order)."""
+    return _HEADER + dump_yaml(calibration.model_dump(mode="python"))
 
 
 def save(calibration: CalibrationFile, folder: str | os.PathLike) -> Path:
@@ -130,17 +153,18 @@ def save(calibration: CalibrationFile, folder: str | os.PathLike) -> Path:
 
 
 def parse(text: str, source: str = CALIBRATION_FILE) -> CalibrationFile:
-    data = parse_yaml(text, source, CalibrationFileError)
-    if not isinstance(data, dict):
-        raise CalibrationFileError(f"{source}: expected a mapping, got {type(data).__name__}")
-    return validate(CalibrationFile, data, source, CalibrationFileError)
+    """A calibration.yaml's text validated (`source` names it in errors)."""
+    return _validated(parse_yaml(text, source, CalibrationFileError), source)
 
 
 def load(path: str | os.PathLike) -> CalibrationFile:
     """Read a calibration.yaml (the file, or the capture folder holding it)."""
     p = Path(path)
     p = p / CALIBRATION_FILE if p.is_dir() else p
-    data = read_yaml(p, CalibrationFileError)
+    return _validated(read_yaml(p, CalibrationFileError), str(p))
+
+
+def _validated(data: Any, source: str) -> CalibrationFile:
     if not isinstance(data, dict):
-        raise CalibrationFileError(f"{p}: expected a mapping, got {type(data).__name__}")
-    return validate(CalibrationFile, data, str(p), CalibrationFileError)
+        raise CalibrationFileError(f"{source}: expected a mapping, got {type(data).__name__}")
+    return validate(CalibrationFile, data, source, CalibrationFileError)

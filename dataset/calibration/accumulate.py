@@ -13,41 +13,13 @@ IMU (gyro rate, specific-force spread) and from the odometry's displacement.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
+from dataset.calibration.config import AccumulateConfig
 from dataset.errors import StationError
 from rig.geometry import interpolate_pose, invert, transform_points
 from rig.livox import ImuSamples, LidarPoints
-
-_STRICT = ConfigDict(extra="forbid", frozen=True)
-
-
-class AccumulateConfig(BaseModel):
-    """How a station's MEMS points are gathered. Lengths in metres, times in nanoseconds."""
-
-    model_config = _STRICT
-
-    sweep_ns: int = Field(default=100_000_000, gt=0)  # one odometry frame
-    min_range_m: float = Field(default=3.0, ge=0)  # the Tele-15's blind zone
-    max_range_m: float = Field(default=1000.0, gt=0)
-    drop_noise_tagged: bool = True  # tag bits flag dust/rain (intensity) and spatial outliers
-    # "static": plain accumulation; "odometry": always deskew + KISS-ICP; "auto": odometry
-    # only when the IMU or the odometry says the vehicle moved in the window
-    motion: Literal["auto", "static", "odometry"] = "auto"
-    # "rig": rig.yaml's window; "detect": the still interval (IMU + odometry) that overlaps it
-    window: Literal["rig", "detect"] = "rig"
-    still_gyro_rad_s: float = Field(default=0.02, gt=0)
-    still_acc_spread_g: float = Field(default=0.02, gt=0)  # std of |specific force| in a frame
-    # odometry over still_span_ns: KISS-ICP on a 15-degree cone jitters by ~0.2 m/s at rest
-    still_speed_mps: float = Field(default=0.4, gt=0)
-    still_span_ns: int = Field(default=500_000_000, gt=0)
-    min_still_ns: int = Field(default=500_000_000, gt=0)
-    # KISS-ICP for a narrow 14.5 x 16.2 degree cone: small voxels, a shorter range
-    odometry_voxel_m: float = Field(default=0.5, gt=0)
-    odometry_max_range_m: float = Field(default=150.0, gt=0)
 
 
 @dataclass(frozen=True)

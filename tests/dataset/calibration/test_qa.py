@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from dataset.qa import depth_edges, overlay
+from dataset.calibration.qa import depth_edges, overlay
 from rig.camera import Intrinsics
 
 

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from dataset.accumulate import (
-    AccumulateConfig,
+from dataset.calibration.accumulate import (
     accumulate,
     collect,
     detect_still_windows,
@@ -19,6 +18,7 @@ from dataset.accumulate import (
     still_intervals,
     usable,
 )
+from dataset.calibration.config import AccumulateConfig
 from dataset.errors import StationError
 from dataset.tls import read_tls
 from rig.capture import open_capture
@@ -26,7 +26,7 @@ from rig.geometry import interpolate_pose, invert, transform_points
 from rig.livox import LidarPoints
 from rig.recording import open_recording
 from rig.sim import load_truth, read_trajectory
-from tests.dataset.sim_fixture import calib_capture
+from tests.dataset.calibration.sim_fixture import calib_capture
 
 
 @pytest.fixture(scope="module")

@@ -6,13 +6,12 @@ camera frame; by default its rotation part only):
 - "mi" (default): the mutual information between the scan's reflectance and the image's grey
   levels at the scan points the camera sees (Pandey et al., AAAI 2012), coarse to fine over
   blurred copies of the image. Both see the same materials, so the statistical dependence is
-  sharpest where every point samples its own surface: on the simulated demo streets (seeds
-  11-15) it brings pitch and yaw from a 0.1 degree error to within 0.035 degree (a third of a
-  pixel); roll, which moves pixels least, is its weak axis (0.01 to 0.14 degree left).
+  sharpest where every point samples its own surface. Roll, which moves pixels least, is its
+  weak axis.
 - "edges": depth edges of the scan (the near side of each jump, rendered at the starting
   extrinsic) against an attraction map exp(-d / tau) of the image's Canny edges (the edge
   alignment of Levinson & Thrun, RSS 2013). It needs no reflectance, and is what a scan without
-  intensity gets, but its own bias is ~0.1 degree at 480 px.
+  intensity gets, but it has a bias of its own.
 The uncertainty is the spread of the optimum over bootstrap resamples of the points. The
 refinement is applied only when it raises the score by more than `gain_to_apply` and its spread
 stays within `max_std_deg`.
@@ -21,14 +20,13 @@ stays within `max_std_deg`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from dataset.calibration.config import RefineConfig
+from dataset.calibration.qa import inverse_depth_image
 from dataset.errors import DatasetError
-from dataset.qa import inverse_depth_image
 from dataset.render import zbuffer
 from rig.camera import Intrinsics, project
 from rig.geometry import (
@@ -39,60 +37,6 @@ from rig.geometry import (
     transform_points,
     translation_error_m,
 )
-
-
-class RefineConfig(BaseModel):
-    """How --refine-extrinsic searches. Pixels unless said otherwise."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    canny_low: int = Field(default=40, ge=0)
-    canny_high: int = Field(default=120, ge=1)
-    blur_px: float = Field(default=1.0, ge=0)
-    attraction_px: float = Field(default=2.0, gt=0)  # tau of exp(-d / tau)
-    depth_jump: float = Field(default=0.1, gt=0)  # relative jump that makes a depth edge
-    splat_px: int = Field(default=1, ge=0)
-    step_deg: float = Field(default=0.3, gt=0)  # Nelder-Mead's first simplex
-    step_m: float = Field(default=0.02, gt=0)
-    # "rotation": translation stays as measured (edges of far structures barely see it);
-    # "full": all six degrees of freedom
-    dof: Literal["rotation", "full"] = "rotation"
-    max_evaluations: int = Field(default=600, ge=10)
-    bootstrap: int = Field(default=8, ge=2)
-    # relative score gain to apply it (None: the method's own, see `gain_to_apply`). The edge
-    # score's own bias is ~0.1 degree (simulated 480 px images), so its smaller gains come from
-    # a good extrinsic and are left alone.
-    min_gain: float | None = Field(default=None, ge=0)
-    max_edge_points: int = Field(default=20_000, ge=100)
-    method: Literal["mi", "edges"] = "mi"
-    # mutual information: (image blur sigma px, Nelder-Mead's first step deg) per level, coarse
-    # to fine; the reflectance and grey-level histogram bins; the scan points scored per frame
-    mi_levels: tuple[tuple[float, float], ...] = ((4.0, 1.0), (1.5, 0.3), (0.0, 0.1))
-    mi_bins: int = Field(default=32, ge=4, le=256)
-    mi_max_range_m: float = Field(default=300.0, gt=0)
-    mi_max_points: int = Field(default=200_000, ge=100)
-    # an optimum that moves by more than this over bootstrap resamples (one sigma, any axis) is
-    # not trusted, whatever its gain
-    max_std_deg: float = Field(default=0.3, gt=0)
-    seed: int = 0
-
-    @model_validator(mode="after")
-    def _levels(self) -> RefineConfig:
-        if not self.mi_levels or any(b < 0 or st <= 0 for b, st in self.mi_levels):
-            raise ValueError(
-                f"mi_levels must be (blur_px >= 0, step_deg > 0) pairs, got {self.mi_levels}"
-            )
-        return self
-
-    @property
-    def gain_to_apply(self) -> float:
-        """min_gain, or the method's own. MI: any gain. Its optimum is the estimate; no gain
-        threshold tells a good start from a bad one, since from the true extrinsic the MI still
-        gains 0.3-0.9 % (its own bias, <= 0.04 degree) and from a 0.1 degree error 0.8-7.4 %
-        (simulated demo streets, seeds 11-13)."""
-        if self.min_gain is not None:
-            return self.min_gain
-        return 0.0 if self.method == "mi" else 0.10
 
 
 @dataclass(frozen=True)

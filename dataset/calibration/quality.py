@@ -1,0 +1,307 @@
+"""Whether to trust a registration: fitness, point-to-plane inlier RMSE, overlap, the
+conditioning of the point-to-plane system at the solution (a flat wall leaves directions
+unconstrained), whether the last ICP stage has settled, and the verdict on them.
+
+`attempt` refines one start (`dataset.calibration.icp.coarse_to_fine`) and judges it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from dataset.calibration.config import IcpStage, QualityThresholds, RegistrationConfig
+from dataset.calibration.icp import (
+    Bound,
+    Level,
+    Pyramid,
+    coarse_to_fine,
+    icp_stage,
+    point_cloud,
+    with_normals,
+)
+from rig.geometry import invert, rotation_angle_deg, transform_points, translation_error_m
+
+
+@dataclass(frozen=True)
+class Conditioning:
+    """The point-to-plane normal matrix H = J^T W J at the solution, about the MEMS points'
+    centroid and the lidar axes, with rotations (radians) scaled by a length L (metres) so that
+    translation and rotation compare: one unit is L metres of translation or one radian.
+
+    eigenvalues: (6,) ascending. ratio: smallest / largest. weak: the least constrained
+    direction in words. std_translation_m / std_rotation_deg: (3,) one-sigma statistical
+    precision about the lidar axes, sigma^2 H^-1 (noise only; optimistic, biases not included).
+    """
+
+    eigenvalues: np.ndarray
+    ratio: float
+    weak_vector: np.ndarray
+    weak: str
+    std_translation_m: np.ndarray
+    std_rotation_deg: np.ndarray
+
+
+@dataclass(frozen=True)
+class Quality:
+    """fitness: fraction of last-level MEMS points with a TLS point within the fitness distance.
+    inlier_rmse_m: RMS point-to-plane residual of the last stage's correspondences. overlap:
+    fraction of the MEMS cloud's occupied voxels holding a point with a TLS neighbour within the
+    overlap distance.
+    residuals_m: (K,) signed point-to-plane residuals of the last-stage inliers."""
+
+    fitness: float
+    inlier_rmse_m: float
+    overlap: float
+    conditioning: Conditioning
+    settled_m: float
+    settled_deg: float
+    n_source: int
+    n_target: int
+    residuals_m: np.ndarray = field(repr=False)
+
+
+# --- the figures ----------------------------------------------------------------------------
+
+
+def _correspondences(
+    tree: cKDTree, level: Level, T_tls_lidar: np.ndarray, max_distance: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Last-level inliers: source points in the tls frame, target points and normals."""
+    src = transform_points(T_tls_lidar, np.asarray(level.source.points))
+    d, idx = tree.query(src, k=1, distance_upper_bound=max_distance, workers=-1)
+    ok = np.isfinite(d)
+    tgt = np.asarray(level.target.points)
+    return src[ok], tgt[idx[ok]], np.asarray(level.target.normals)[idx[ok]], ok.size
+
+
+def _tukey_weights(r: np.ndarray, k: float | None) -> np.ndarray:
+    if not k:
+        return np.ones_like(r)
+    return np.where(np.abs(r) < k, (1.0 - (r / k) ** 2) ** 2, 0.0)
+
+
+def conditioning(
+    p_tls: np.ndarray,
+    normals: np.ndarray,
+    residuals: np.ndarray,
+    weights: np.ndarray,
+    R_lidar_tls: np.ndarray,
+    length_m: float,
+) -> Conditioning:
+    """Conditioning of the point-to-plane system at p (tls frame), expressed about the lidar axes.
+
+    Residual r = n . (p - q); a small motion (t, w) about the centroid c changes it by
+    n . t + ((p - c) x n) . w: one Jacobian row [n, (p - c) x n]. Rotations are scaled by
+    `length_m` (see `Conditioning`).
+    """
+    c = np.average(p_tls, axis=0, weights=weights)
+    arm = p_tls - c
+    L = float(length_m)
+    J = np.hstack([normals, np.cross(arm, normals)])
+    R6 = np.zeros((6, 6))
+    R6[:3, :3] = R6[3:, 3:] = R_lidar_tls  # tls-frame motion -> lidar axes
+    J = J @ R6.T
+    H = (J * weights[:, None]).T @ J
+    scale = np.diag([1.0, 1.0, 1.0, 1.0 / L, 1.0 / L, 1.0 / L])
+    Hn = scale @ H @ scale
+    values, vectors = np.linalg.eigh(Hn)
+    ratio = float(max(values[0], 0.0) / values[-1]) if values[-1] > 0 else 0.0
+    weak_vector = vectors[:, 0] * np.sign(vectors[np.argmax(np.abs(vectors[:, 0])), 0])
+    dof = max(float(weights.sum()) - 6.0, 1.0)
+    sigma2 = float(np.sum(weights * residuals**2) / dof)
+    cov = sigma2 * np.linalg.pinv(H)
+    std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return Conditioning(
+        eigenvalues=values,
+        ratio=ratio,
+        weak_vector=weak_vector,
+        weak=_describe(weak_vector),
+        std_translation_m=std[:3],
+        std_rotation_deg=np.degrees(std[3:]),
+    )
+
+
+def _describe(v: np.ndarray) -> str:
+    """A 6-vector (translation, length-scaled rotation) in words, about the lidar axes."""
+    t, w = v[:3], v[3:]
+    part, axis = (
+        ("translation along", t)
+        if np.linalg.norm(t) >= np.linalg.norm(w)
+        else ("rotation about", w)
+    )
+    axis = axis / np.linalg.norm(axis)
+    return f"{part} lidar ({axis[0]:+.2f}, {axis[1]:+.2f}, {axis[2]:+.2f})"
+
+
+def overlap(
+    source_lidar: np.ndarray,
+    tree: cKDTree,
+    T_tls_lidar: np.ndarray,
+    voxel_m: float,
+    distance_m: float,
+    angle_deg: float,
+) -> float:
+    """Fraction of the source's occupied `voxel_m` voxels holding a point with a TLS neighbour
+    within `distance_m + range * tan(angle_deg)` (a scanner samples by angle: far surfaces are
+    sparser); independent of how densely the MEMS sampled each region.
+
+    tree: a scipy cKDTree over the TLS points (tls frame).
+    """
+    src = np.asarray(point_cloud(source_lidar).voxel_down_sample(distance_m / 2).points)
+    if len(src) == 0:
+        return 0.0
+    reach = distance_m + np.linalg.norm(src, axis=1) * math.tan(math.radians(angle_deg))
+    pts = transform_points(T_tls_lidar, src)
+    d, _ = tree.query(pts, k=1, distance_upper_bound=float(reach.max()), workers=-1)
+    keys = np.floor(pts / voxel_m).astype(np.int64)
+    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    covered = np.zeros(int(inverse.max()) + 1, dtype=bool)
+    np.logical_or.at(covered, inverse.ravel(), d <= reach)
+    return float(covered.mean())
+
+
+def _settle(level: Level, stage: IcpStage, T_tls_lidar: np.ndarray) -> tuple[float, float]:
+    """How far (m, deg) five more iterations of the last stage move the solution."""
+    T2 = icp_stage(level, stage, T_tls_lidar, iterations=5)
+    delta = invert(T_tls_lidar) @ T2
+    cos = np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.linalg.norm(delta[:3, 3])), float(np.degrees(np.arccos(cos)))
+
+
+def evaluate(
+    levels: dict[float, Level],
+    stages: Sequence[IcpStage],
+    T_tls_lidar: np.ndarray,
+    source_lidar: np.ndarray,
+    cfg: RegistrationConfig,
+) -> Quality:
+    """Quality figures at a solution (see `Quality`), including the settle check."""
+    last = stages[-1]
+    level = levels[last.voxel_m]
+    tree = cKDTree(np.asarray(level.target.points))
+    settled_m, settled_deg = _settle(level, last, T_tls_lidar)
+    t = cfg.quality
+    near_p, _, _, n_source = _correspondences(tree, level, T_tls_lidar, t.fitness_distance_m)
+    p, q, n, _ = _correspondences(tree, level, T_tls_lidar, last.max_distance_m)
+    residuals = np.sum((p - q) * n, axis=1)
+    weights = _tukey_weights(residuals, last.kernel_k_m)
+    if weights.sum() < 6:
+        cond, rmse = no_conditioning(), float("inf")
+    else:
+        R_lidar_tls = invert(T_tls_lidar)[:3, :3]
+        cond = conditioning(p, n, residuals, weights, R_lidar_tls, cfg.quality.condition_length_m)
+        rmse = float(np.sqrt(np.mean(residuals**2)))
+    return Quality(
+        fitness=len(near_p) / max(n_source, 1),
+        inlier_rmse_m=rmse,
+        overlap=overlap(
+            source_lidar,
+            tree,
+            T_tls_lidar,
+            t.overlap_voxel_m,
+            t.overlap_distance_m,
+            t.overlap_angle_deg,
+        ),
+        conditioning=cond,
+        settled_m=settled_m,
+        settled_deg=settled_deg,
+        n_source=n_source,
+        n_target=len(level.target.points),
+        residuals_m=residuals,
+    )
+
+
+def no_conditioning() -> Conditioning:
+    """The conditioning of a system without correspondences: nothing constrained."""
+    return Conditioning(np.zeros(6), 0.0, np.zeros(6), "no correspondences", np.full(3, np.inf),
+                        np.full(3, np.inf))  # fmt: skip
+
+
+def no_quality(n_source: int) -> Quality:
+    """The figures of no registration at all (of `n_source` MEMS points)."""
+    return Quality(0.0, float("inf"), 0.0, no_conditioning(), float("inf"), float("inf"), n_source,
+                   0, np.zeros(0))  # fmt: skip
+
+
+def verdict(quality: Quality, thresholds: QualityThresholds) -> tuple[str, ...]:
+    """The reasons to reject (empty: accept)."""
+    t, q = thresholds, quality
+    if q.fitness == 0.0:
+        return (f"no overlap: no MEMS point has a TLS point within {t.fitness_distance_m} m",)
+    reasons: list[str] = []
+    if q.fitness < t.min_fitness:
+        reasons.append(f"fitness {q.fitness:.3f} < {t.min_fitness}")
+    if not q.inlier_rmse_m <= t.max_inlier_rmse_m:
+        reasons.append(f"inlier RMSE {q.inlier_rmse_m:.4f} m > {t.max_inlier_rmse_m} m")
+    if q.overlap < t.min_overlap:
+        reasons.append(f"overlap {q.overlap:.3f} < {t.min_overlap}")
+    if q.conditioning.ratio < t.min_condition:
+        reasons.append(
+            f"degenerate geometry: condition {q.conditioning.ratio:.2e} < {t.min_condition:.0e} "
+            f"(weak: {q.conditioning.weak})"
+        )
+    if q.settled_m > t.settle_m or q.settled_deg > t.settle_deg:
+        reasons.append(f"not converged: last stage still moves {q.settled_m * 1000:.2f} mm / "
+                       f"{q.settled_deg:.4f} deg")  # fmt: skip
+    return tuple(reasons)
+
+
+def scene_conditioning(source: Pyramid, cfg: RegistrationConfig) -> Conditioning:
+    """Conditioning of the MEMS scene alone, from the MEMS points' own normals (lidar frame):
+    which motions the surfaces it sees could constrain at all, before any TLS is involved. A
+    flat wall leaves two translations and a rotation free whatever the scan and the pose."""
+    voxel = (
+        min(v for v in source if v >= cfg.scene_voxel_m)
+        if max(source) >= cfg.scene_voxel_m
+        else max(source)
+    )
+    cloud = with_normals(source[voxel], cfg.normal_neighbours)
+    p, n = np.asarray(cloud.points), np.asarray(cloud.normals)
+    return conditioning(
+        p, n, np.zeros(len(p)), np.ones(len(p)), np.eye(3), cfg.quality.condition_length_m
+    )
+
+
+# --- one start, refined and judged ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """A start refined and judged: where it ended (`T_tls_lidar`), its figures, the reasons to
+    reject it (empty: accepted) and the method that proposed the start."""
+
+    T_tls_lidar: np.ndarray
+    quality: Quality
+    reasons: tuple[str, ...]
+    method: str
+
+    def score(self) -> tuple[bool, float, float]:
+        # accepted first, then the most overlap explained, then the smallest residual
+        q = self.quality
+        return (not self.reasons, round(q.fitness * q.overlap, 3), -q.inlier_rmse_m)
+
+
+def attempt(
+    source: Pyramid,
+    source_pts: np.ndarray,
+    broad_levels: dict[float, Level],
+    broad: np.ndarray,
+    bound: Bound,
+    cfg: RegistrationConfig,
+    method: str,
+) -> Attempt:
+    """One start (`bound.T0`) refined by the coarse-to-fine ICP and judged."""
+    T, levels = coarse_to_fine(source, broad_levels, broad, bound, cfg)
+    quality = evaluate(levels, cfg.stages, T, source_pts, cfg)
+    reasons = verdict(quality, cfg.quality)
+    if not bound.holds(T):
+        reasons += (
+            f"left the initial error bound: moved {translation_error_m(T, bound.T0):.2f} m / "
+            f"{rotation_angle_deg(T, bound.T0):.1f} deg from its start",
+        )
+    return Attempt(T, quality, reasons, method)
