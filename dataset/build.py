@@ -45,78 +45,26 @@ from pathlib import Path
 from typing import Literal, Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from dataset import kitti as kt
 from dataset import render as rd
 from dataset import store
 from dataset.calibration import calibration_file
 from dataset.calibration.calibration_file import CALIBRATION_FILE, CalibrationFile
-from dataset.errors import DatasetError
+from dataset.errors import BuildError
+from dataset.render import GroundTruthConfig, PartialDepthConfig
 from rig.camera import Intrinsics
 from rig.errors import LeadError
 from rig.files import atomic_write, remove_stale_temporaries
 from rig.geometry import invert, transform_points
 from rig.timebase import adjusted_gps_to_unix_ns
 
-
-class BuildError(DatasetError):
-    """A build that cannot start: bad sources, a bad configuration, an executor that fails."""
-
-
 # --- configuration -----------------------------------------------------------------------------
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class PartialDepthConfig(_Strict):
-    """The model's input depth: the MEMS points of a window around each frame."""
-
-    window_ms: float = Field(100.0, gt=0)  # the Tele-15 covers ~99 % of its FoV in 0.1 s
-    max_offset_ms: float = Field(50.0, ge=0)  # no point this close to the frame: flagged
-    z_min_m: float = Field(0.5, gt=0)
-    z_max_m: float = Field(rd.MAX_RANGE_M, gt=0)
-    visibility_kernel: int = Field(5, ge=1)  # odd; 1 disables the occlusion removal
-    visibility_threshold: float = Field(0.1, ge=0)
-
-    @model_validator(mode="after")
-    def _odd(self) -> PartialDepthConfig:
-        if self.visibility_kernel % 2 == 0:
-            raise ValueError(f"visibility_kernel must be odd, got {self.visibility_kernel}")
-        return self
-
-
-class GroundTruthConfig(_Strict):
-    """Ground truth at the stations (see `dataset.render.render_ground_truth`)."""
-
-    tls_angular_step_deg: float | None = Field(None, gt=0)  # None: estimated from the scan
-    splat_scale: float = Field(1.0, gt=0)
-    max_splat_px: int = Field(8, ge=0)
-    occlusion_threshold: float = Field(0.05, ge=0)
-    oblique_plane_m: float = Field(1.0, gt=0)
-    fit_windows: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
-    fit_min_points: int = Field(5, ge=3)
-    fit_max_residual: float = Field(0.003, gt=0)
-    fit_noise_m: float = Field(0.01, ge=0)
-    fit_min_spread_px: float = Field(0.25, ge=0)
-    fit_max_offset: float = Field(1.0, gt=0)
-    fit_min_fill: float = Field(0.0, ge=0)  # 0.6 trades coverage for fewer gap leaks
-    z_min_m: float = Field(0.5, gt=0)
-    z_max_m: float = Field(rd.MAX_RANGE_M, gt=0)
-    seen_through: bool = True  # drop depths the scanner cannot vouch for (its shadows)
-    seen_through_step: float = Field(1.1, gt=1)
-    dynamic_rel_tolerance: float = Field(0.05, ge=0)  # MEMS vs TLS disagreement
-    dynamic_abs_tolerance_m: float = Field(0.3, ge=0)
-    dynamic_dilate_px: int = Field(6, ge=0)
-    # Drop what the station's still camera saw move: in the frame itself, and the scan points
-    # taken (LAS gps_time) while their pixel saw motion; without point times, any pixel
-    # where something moved during the station's frames (see `dataset.render.motion_masks`).
-    motion_mask: bool = True
-    motion_abs_threshold: float = Field(12.0, ge=0)  # 8-bit levels
-    motion_rel_threshold: float = Field(0.08, ge=0)
-    motion_dilate_px: int = Field(4, ge=0)
 
 
 class SplitConfig(_Strict):
@@ -307,10 +255,7 @@ def _build_lead(task: LeadTask, ds: Path, cfg: BuildConfig, stats: dict) -> stor
     image = _store_frame(task.frame, ds, task, cfg.fsync)
     prev = _neighbour(lambda: _store_frame(task.prev, ds, task, cfg.fsync))
     nxt = _neighbour(lambda: _store_frame(task.next, ds, task, cfg.fsync))
-    partial = rd.render_partial_depth(
-        task.intrinsics, task.points_lidar, task.T_cam_lidar, z_min=p.z_min_m, z_max=p.z_max_m,
-        visibility_kernel=p.visibility_kernel, visibility_threshold=p.visibility_threshold,
-    )  # fmt: skip
+    partial = rd.render_partial_depth(task.intrinsics, task.points_lidar, task.T_cam_lidar, p)
     quality: dict = {
         "neighbours_dropped": (task.prev is not None and prev is None)
         + (task.next is not None and nxt is None),
@@ -464,15 +409,7 @@ def _compute_view(task: LeadTask, g: GroundTruthConfig) -> StationView:
     scan = _load_scan(st.scan, g.tls_angular_step_deg)
     T_cam_tls = np.ascontiguousarray(task.T_cam_lidar @ st.T_lidar_tls, dtype=np.float64)
     pts = transform_points(T_cam_tls, scan.points).astype(np.float32)
-    res = rd.render_ground_truth(
-        task.intrinsics, pts, scan.spacing, splat_scale=g.splat_scale,
-        max_splat_px=g.max_splat_px, occlusion_threshold=g.occlusion_threshold,
-        oblique_plane_m=g.oblique_plane_m, fit_windows=tuple(g.fit_windows),
-        fit_min_points=g.fit_min_points, fit_max_residual=g.fit_max_residual,
-        fit_noise_m=g.fit_noise_m, fit_min_spread_px=g.fit_min_spread_px,
-        fit_max_offset=g.fit_max_offset, fit_min_fill=g.fit_min_fill, z_min=g.z_min_m,
-        z_max=g.z_max_m,
-    )  # fmt: skip
+    res = rd.render_ground_truth(task.intrinsics, pts, scan.spacing, g)
     seen = np.ones(res.depth.shape, dtype=bool)
     if g.seen_through:
         seen = rd.seen_through(task.intrinsics, res.depth, scan.view, invert(T_cam_tls),
@@ -573,10 +510,7 @@ def ground_truth_stages(task: LeadTask, cfg: BuildConfig) -> dict[str, np.ndarra
     if task.station is None:
         raise BuildError(f"{task.sample_id}: not a station sample, it has no ground truth")
     p = cfg.partial
-    partial = rd.render_partial_depth(
-        task.intrinsics, task.points_lidar, task.T_cam_lidar, z_min=p.z_min_m, z_max=p.z_max_m,
-        visibility_kernel=p.visibility_kernel, visibility_threshold=p.visibility_threshold,
-    )  # fmt: skip
+    partial = rd.render_partial_depth(task.intrinsics, task.points_lidar, task.T_cam_lidar, p)
     stages: dict[str, np.ndarray] = {"partial": partial}
     _station_ground_truth(task, partial, cfg.ground_truth, stages)
     return stages
@@ -603,7 +537,7 @@ def _motion(task: LeadTask, view: StationView, gt: np.ndarray, g) -> np.ndarray:
     if g.motion_dilate_px > 0 and out.any():
         from scipy import ndimage
 
-        out = ndimage.binary_dilation(out, structure=rd._disk(int(g.motion_dilate_px)))
+        out = ndimage.binary_dilation(out, structure=rd.disk(int(g.motion_dilate_px)))
     return out
 
 

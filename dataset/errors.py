@@ -28,3 +28,11 @@ class CalibrationFileError(DatasetError):
 class StationError(DatasetError):
     """A capture's station that cannot be calibrated: no station, no LiDAR data in its window,
     no still interval where one was asked for."""
+
+
+class RenderError(DatasetError):
+    """Inputs that cannot be rendered (bad shapes, non-finite parameters)."""
+
+
+class BuildError(DatasetError):
+    """A build that cannot start: bad sources, a bad configuration, an executor that fails."""

@@ -190,46 +190,119 @@ def _radial(dist: np.ndarray, r2: np.ndarray) -> np.ndarray:
 
 
 class Projection(NamedTuple):
-    """Result of `project`: pixel coordinates (N, 2) float64 (NaN where the point does not
-    project), depth z (N,) float64 metres along the optical axis, and in_front (N,) bool (z > 0)."""
+    """Result of `project`: pixel coordinates (N, 2) (NaN where the point does not project),
+    depth z (N,) metres along the optical axis, and in_front (N,) bool (z > 0). Float32 for
+    float32 points, float64 otherwise."""
 
     uv: np.ndarray
     z: np.ndarray
     in_front: np.ndarray
 
 
-def distort_normalized(intrinsics: Intrinsics, xy: np.ndarray) -> np.ndarray:
-    """Apply the distortion to normalised coordinates (N, 2) (x' = X/Z, y' = Y/Z) -> (N, 2)."""
-    x, y = xy[:, 0], xy[:, 1]
-    d = np.zeros(8)
-    d[: len(intrinsics.dist)] = intrinsics.dist
-    p1, p2 = d[2], d[3]
+def _as_float(a: np.ndarray) -> np.ndarray:
+    """float32 stays float32 (large clouds); anything else becomes float64."""
+    a = np.asarray(a)
+    return a.astype(np.float32 if a.dtype == np.float32 else np.float64, copy=False)
+
+
+def _series(r2: np.ndarray, coeffs: tuple[np.floating, ...]) -> np.ndarray | np.floating:
+    """1 + r2 (c0 + r2 (c1 + r2 c2)), evaluated as written (Horner) but with the products by a
+    zero coefficient left out: for finite r2 they add exactly 0, so the result is the same bit
+    for bit (the common 5-coefficient model has no rational part, and often no k3)."""
+    acc: np.ndarray | np.floating = coeffs[-1]
+    for c in (*coeffs[-2::-1], r2.dtype.type(1.0)):
+        acc = c + r2 * acc if isinstance(acc, np.ndarray) or acc != 0 else c
+    return acc
+
+
+def _distort(
+    intrinsics: Intrinsics, x: np.ndarray, y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """OpenCV's distortion of normalised coordinates x, y (N,), in their dtype, and whether each
+    lies within the model's valid radius (`Intrinsics.max_normalized_radius`)."""
+    f = x.dtype.type
+    dist = (*intrinsics.dist, *(0.0,) * (8 - len(intrinsics.dist)))
+    k1, k2, p1, p2, k3, k4, k5, k6 = (f(d) for d in dist)
+    r_max = intrinsics.max_normalized_radius
     r2 = x * x + y * y
-    radial = _radial(d, r2)
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    inside = r2 <= (f(np.finfo(f).max) if math.isinf(r_max) else f(r_max * r_max))
+    radial = _series(r2, (k1, k2, k3))
+    den = _series(r2, (k4, k5, k6))
+    if isinstance(den, np.ndarray):
+        radial = radial / den
+    xd = x * radial if isinstance(radial, np.ndarray) else x.copy()
+    yd = y * radial if isinstance(radial, np.ndarray) else y.copy()
+    # Terms with a zero coefficient add (signed) zeros only: left out, the same result.
+    if p1 or p2:
+        two_xy = f(2.0) * x * y
+        if p1:
+            xd += p1 * two_xy
+            yd += p1 * (r2 + f(2.0) * y * y)
+        if p2:
+            xd += p2 * (r2 + f(2.0) * x * x)
+            yd += p2 * two_xy
+    return xd, yd, inside
+
+
+def distort_normalized(intrinsics: Intrinsics, xy: np.ndarray) -> np.ndarray:
+    """Apply the distortion to normalised coordinates (N, 2) (x' = X/Z, y' = Y/Z) -> (N, 2),
+    float32 for float32 input, float64 otherwise."""
+    xy = _as_float(xy)
+    xd, yd, _ = _distort(intrinsics, xy[:, 0], xy[:, 1])
     return np.stack([xd, yd], axis=1)
 
 
+def pixel_coordinates(
+    intrinsics: Intrinsics,
+    points_cam: np.ndarray,
+    *,
+    z_min: float | None = None,
+    z_max: float = math.inf,
+    shift: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The projection itself, column by column: pixel coordinates u + shift, v + shift (N,)
+    and depth z (N,) (a contiguous copy) of points (N, 3) in the camera frame, metres.
+
+    Float32 points are projected in float32 (clouds of tens of millions of points), anything
+    else in float64. u is non-finite for a point that does not project: z outside
+    [z_min, z_max] (z_min None: z > 0), or beyond `intrinsics.max_normalized_radius` (v may
+    then be finite). `shift` is added to the principal point (a z-buffer shifts by 1.5 so that
+    truncating finds the pixel, `floor(u + 0.5) + 1`, without a branch for negative u).
+    """
+    pts = _as_float(points_cam)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise CameraError(f"project: expected points (N, 3), got shape {pts.shape}")
+    f = pts.dtype.type
+    z = pts[:, 2].copy()  # contiguous: comparisons on a strided column are many times slower
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv = f(1.0) / z
+        ok = z > 0 if z_min is None else z >= f(z_min)
+        ok &= z <= f(z_max)
+        inv /= ok  # x / 1 = x exactly; x / 0 = inf (or NaN) marks the point invalid
+        u = pts[:, 0] * inv
+        v = pts[:, 1] * inv
+        if any(intrinsics.dist):
+            u, v, inside = _distort(intrinsics, u, v)
+            u /= inside
+        u *= f(intrinsics.fx)
+        u += f(intrinsics.cx) + f(shift)
+        v *= f(intrinsics.fy)
+        v += f(intrinsics.cy) + f(shift)
+    return u, v, z
+
+
 def project(intrinsics: Intrinsics, points_cam: np.ndarray) -> Projection:
-    """Project points (N, 3) in the camera frame (metres) to pixels with the distortion model.
+    """Project points (N, 3) in the camera frame (metres) to pixels with the distortion model
+    (`pixel_coordinates`; float32 points in float32, others in float64).
 
     `uv` is NaN for points that do not project: behind or on the camera plane (z <= 0), or
     beyond `intrinsics.max_normalized_radius` where the distortion polynomial folds back.
     Points in front but outside the image keep their (out-of-range) coordinates.
     """
-    pts = np.asarray(points_cam, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise CameraError(f"project: expected points (N, 3), got shape {pts.shape}")
-    z = pts[:, 2].copy()
-    in_front = z > 0
-    safe_z = np.where(in_front, z, 1.0)
-    xy = pts[:, :2] / safe_z[:, None]
-    ok = in_front & (np.hypot(xy[:, 0], xy[:, 1]) <= intrinsics.max_normalized_radius)
-    xy = distort_normalized(intrinsics, xy) if intrinsics.dist else xy
-    uv = xy * [intrinsics.fx, intrinsics.fy] + [intrinsics.cx, intrinsics.cy]
-    uv[~ok] = np.nan
-    return Projection(uv, z, in_front)
+    u, v, z = pixel_coordinates(intrinsics, points_cam)
+    uv = np.stack([u, v], axis=1)
+    uv[~np.isfinite(u)] = np.nan
+    return Projection(uv, z, z > 0)
 
 
 def unproject_pixels(intrinsics: Intrinsics, uv: np.ndarray) -> np.ndarray:

@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 
 from dataset.calibration.config import RefineConfig
-from dataset.calibration.qa import inverse_depth_image
+from dataset.calibration.qa import NEAR_M, inverse_depth_image
 from dataset.errors import DatasetError
-from dataset.render import zbuffer
+from dataset.render.zbuffer import project_to_pixels, zbuffer
 from rig.camera import Intrinsics, project
 from rig.geometry import (
     exp_se3,
@@ -99,16 +99,17 @@ def attraction_map(image: np.ndarray, cfg: RefineConfig) -> np.ndarray:
     return np.exp(-dist / cfg.attraction_px).astype(np.float32)
 
 
-def _in_image(intrinsics: Intrinsics, points_cam: np.ndarray):
-    """The projection of points (N, 3), camera frame, and which land in the image: their
-    indices (M,) and nearest pixel's column u and row v (M,) int64."""
-    proj = project(intrinsics, points_cam)
-    pix = np.round(proj.uv)
-    ok = np.isfinite(pix).all(axis=1)
-    w, h = intrinsics.size
-    ok[ok] &= (pix[ok, 0] >= 0) & (pix[ok, 0] < w) & (pix[ok, 1] >= 0) & (pix[ok, 1] < h)
-    idx = np.flatnonzero(ok)
-    return proj, idx, pix[idx, 0].astype(np.int64), pix[idx, 1].astype(np.int64)
+def _in_image(
+    intrinsics: Intrinsics, points_cam: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The points (N, 3) (camera frame, projected in float64, at least `NEAR_M` away) that
+    land in the image: their indices (M,), depths z (M,) and pixel's column u and row v (M,)
+    int64."""
+    pp = project_to_pixels(
+        intrinsics, np.asarray(points_cam, np.float64), z_min=NEAR_M, z_max=np.inf
+    )
+    v, u = np.divmod(pp.pixel.astype(np.int64), intrinsics.width)
+    return pp.source, pp.z, u, v
 
 
 def depth_edges(points_lidar, intrinsics: Intrinsics, T_cam_lidar, cfg: RefineConfig):
@@ -124,9 +125,9 @@ def depth_edges(points_lidar, intrinsics: Intrinsics, T_cam_lidar, cfg: RefineCo
     both = (inv > 0) & (far < empty)
     jump = np.zeros_like(inv)
     jump[both] = 1.0 - far[both] / inv[both]
-    proj, idx, u, v = _in_image(intrinsics, cam)
+    idx, z, u, v = _in_image(intrinsics, cam)
     # visible: the point is the one the z-buffer kept (within 1 %)
-    visible = np.abs(1.0 / proj.z[idx] - inv[v, u]) <= 0.01 * inv[v, u]
+    visible = np.abs(1.0 / z - inv[v, u]) <= 0.01 * inv[v, u]
     strong = jump[v, u] >= cfg.depth_jump
     keep = idx[visible & strong]
     return points_lidar[keep], np.clip(jump[v, u][visible & strong], 0, 1)
@@ -149,8 +150,8 @@ def seen_points(points_lidar, intrinsics: Intrinsics, T_cam_lidar, max_range_m: 
     refinement tries."""
     cam = transform_points(T_cam_lidar, points_lidar).astype(np.float32)
     zb = zbuffer(intrinsics, cam, z_min=0.5, z_max=max_range_m)
-    proj, idx, u, v = _in_image(intrinsics, cam)
-    z, nearest = proj.z[idx], zb[v, u]
+    idx, z, u, v = _in_image(intrinsics, cam)
+    nearest = zb[v, u]
     return idx[(z <= max_range_m) & (np.abs(z - nearest) <= 0.01 * nearest)]
 
 

@@ -10,7 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rig.camera import Intrinsics, project
+from dataset.render.zbuffer import zbuffer
+from rig.camera import Intrinsics
 from rig.files import OutputFile
 from rig.geometry import transform_points
 
@@ -21,22 +22,18 @@ def _turbo() -> np.ndarray:
     return lut[:, 0, ::-1]
 
 
+NEAR_M = 0.1  # nearer points are not drawn (nor used to judge what the camera sees)
+
+
 def inverse_depth_image(
     intrinsics: Intrinsics, points_cam: np.ndarray, radius: int = 1
 ) -> np.ndarray:
-    """(H, W) float32 inverse depth (1/m, 0 = nothing) of points (camera frame): the nearest
-    point per pixel, each point grown to a (2 radius + 1) square by a grey dilation (which
-    keeps the nearest, i.e. the largest inverse depth)."""
-    w, h = intrinsics.size
-    pts = points_cam[points_cam[:, 2] > 0.1]
-    proj = project(intrinsics, pts)
-    pix = np.round(proj.uv)
-    ok = np.isfinite(pix).all(axis=1)
-    pix, z = pix[ok].astype(np.int64), proj.z[ok]
-    ok = (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
-    pix, z = pix[ok], z[ok]
-    inv = np.zeros((h, w), np.float32)
-    np.maximum.at(inv, (pix[:, 1], pix[:, 0]), (1.0 / z).astype(np.float32))
+    """(H, W) float32 inverse depth (1/m, 0 = nothing) of points (camera frame, metres, at
+    least `NEAR_M` away): the nearest point per pixel (the z-buffer, in float64), each point
+    grown to a (2 radius + 1) square by a grey dilation (which keeps the nearest, i.e. the
+    largest inverse depth)."""
+    depth = zbuffer(intrinsics, np.asarray(points_cam, np.float64), z_min=NEAR_M, z_max=np.inf)
+    inv = np.divide(1.0, depth, out=np.zeros_like(depth), where=depth > 0).astype(np.float32)
     if radius > 0:
         inv = cv2.dilate(inv, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
     return inv
