@@ -274,7 +274,7 @@ def frames_by_split(
     is an error), or every left-camera frame of every drive as "train" when there are none."""
     root = Path(root)
     if not split_files:
-        out = []
+        out: list[tuple[str, KittiFrame]] = []
         for date, drive in find_drives(root):
             if (root / date / drive / "image_02").is_dir():
                 out.extend(("train", f) for f in drive_frames(root, date, drive, "02"))

@@ -212,6 +212,9 @@ class SourceRecord(_Strict):
     timestamp_ns: int | None = None
 
 
+QualityFlags = dict[str, float | int | bool | str | None]  # a sample's checks, by name
+
+
 class SampleRecord(_Strict):
     """One manifest line. Paths are relative to the dataset folder."""
 
@@ -228,7 +231,7 @@ class SampleRecord(_Strict):
     # Metres the vehicle drove from t-1 to t and from t to t+1 (GNSS speed over ground), each
     # None where unknown (no GNSS log, no fix around the frames, no such neighbour).
     travel_m: tuple[NonNegativeFloat | None, NonNegativeFloat | None] | None = None
-    quality: dict[str, float | int | bool | str | None] = Field(default_factory=dict)
+    quality: QualityFlags = Field(default_factory=dict)
 
     def paths(self) -> list[str]:
         """Every file the sample refers to."""

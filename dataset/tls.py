@@ -161,7 +161,7 @@ _PLY_TYPES = {
     "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }  # fmt: skip
-_PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
+_PLY_FORMATS = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": ">"}  # byte order
 
 
 @dataclass(frozen=True)
@@ -301,7 +301,7 @@ def _read_pcd_open3d(path: Path, count: int) -> TlsScan:
     """LZF-compressed PCD: Open3D decodes it and returns an empty cloud when that fails."""
     import open3d as o3d
 
-    cloud = o3d.t.io.read_point_cloud(str(path))
+    cloud = o3d.t.io.read_point_cloud(path)
     got = 0 if "positions" not in cloud.point else int(cloud.point.positions.shape[0])
     if got != count:
         raise ScanFormatError(f"{path}: compressed PCD announces {count} points, decoded {got}")

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dataset.calibration.config import AccumulateConfig
+from dataset.calibration.config import AccumulateConfig, AccumulationMethod
 from dataset.errors import StationError
 from rig.geometry import interpolate_pose, invert, transform_points
 from rig.livox import ImuSamples, LidarPoints
@@ -47,7 +47,7 @@ class Accumulated:
     points: np.ndarray
     reflectivity: np.ndarray
     timestamps_ns: np.ndarray
-    method: str
+    method: AccumulationMethod
     moved_m: float
     n_sweeps: int
 
@@ -221,12 +221,12 @@ def pick_window(
     """The still interval overlapping rig.yaml's window the most (StationError when none)."""
     a, b = rig_window
     overlaps = [(min(b, e) - max(a, s), (s, e)) for s, e in still]
-    best = max(overlaps, default=(0, None))
-    if best[0] <= 0:
+    overlap, window = max(overlaps, default=(0, (a, b)))
+    if overlap <= 0:
         raise StationError(
             f"station {name}: no still interval (IMU + odometry) overlaps its window [{a}, {b}] ns"
         )
-    return best[1]
+    return window
 
 
 # --- accumulation ---------------------------------------------------------------------------

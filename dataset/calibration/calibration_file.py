@@ -33,6 +33,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from dataset.calibration.config import AccumulationMethod, RegistrationMethod
 from dataset.errors import CalibrationFileError
 from rig.camera import Intrinsics
 from rig.capture import IntrinsicsSpec, Matrix4, Name
@@ -66,7 +67,7 @@ class QualityEntry(_Strict):
 
 
 class AccumulationEntry(_Strict):
-    method: Literal["static", "odometry"]
+    method: AccumulationMethod
     window_ns: list[int] = Field(min_length=2, max_length=2)
     points: int
     sweeps: int
@@ -77,7 +78,7 @@ class StationEntry(_Strict):
     verdict: Literal["accepted", "rejected"]
     reason: str
     T_lidar_tls: Matrix4 | None = None
-    method: Literal["initial", "global", "none"]
+    method: RegistrationMethod
     scan: str
     scan_points: int
     quality: QualityEntry

@@ -17,6 +17,11 @@ from rig.settings import validate
 
 _STRICT = ConfigDict(extra="forbid", frozen=True)
 
+# How a station's MEMS points were gathered, and where its registration started from (the
+# guess, the global search, or nowhere: not registered).
+AccumulationMethod = Literal["static", "odometry"]
+RegistrationMethod = Literal["initial", "global", "none"]
+
 
 # --- accumulation ---------------------------------------------------------------------------
 

@@ -82,19 +82,18 @@ class Refinement:
 
     @property
     def delta_rotation_deg(self) -> float:
-        return rotation_angle_deg(self.T_cam_lidar_refined, self.T_cam_lidar_before)
+        return float(rotation_angle_deg(self.T_cam_lidar_refined, self.T_cam_lidar_before))
 
     @property
     def delta_translation_m(self) -> float:
-        return translation_error_m(self.T_cam_lidar_refined, self.T_cam_lidar_before)
+        return float(translation_error_m(self.T_cam_lidar_refined, self.T_cam_lidar_before))
 
 
 def attraction_map(image: np.ndarray, cfg: RefineConfig) -> np.ndarray:
     """exp(-d / tau) of the distance d (pixels) to the image's nearest Canny edge."""
     grey = _grey(image).astype(np.uint8)
-    if cfg.blur_px > 0:
-        grey = cv2.GaussianBlur(grey, (0, 0), cfg.blur_px)
-    edges = cv2.Canny(grey, cfg.canny_low, cfg.canny_high)
+    blurred = cv2.GaussianBlur(grey, (0, 0), cfg.blur_px) if cfg.blur_px > 0 else grey
+    edges = cv2.Canny(blurred, cfg.canny_low, cfg.canny_high)
     dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 5)
     return np.exp(-dist / cfg.attraction_px).astype(np.float32)
 
@@ -283,12 +282,12 @@ def _maximise(frames, intrinsics, T0, cfg: RefineConfig, picks=None, fine_only=F
         levels = list(enumerate(cfg.mi_levels))
         for k, (_, step_deg) in levels[-1:] if fine_only else levels:
 
-            def cost(x, k=k, T=T):
+            def mi_cost(x, k=k, T=T):
                 return -mi_score(frames, intrinsics, exp_se3(twist(x)) @ T, picks, k, cfg.mi_bins)
 
-            # 1e-5 rad is 0.0006 degree; MI moves by ~1e-3 per 0.01 degree near its peak
+            # 1e-5 rad is 0.0006 degree, far below what the score can tell apart
             x = _nelder_mead(
-                cost, 6 if full else 3, steps(step_deg), cfg.max_evaluations, 1e-5, 1e-5
+                mi_cost, 6 if full else 3, steps(step_deg), cfg.max_evaluations, 1e-5, 1e-5
             )
             T = exp_se3(twist(x)) @ T
         return T

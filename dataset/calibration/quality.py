@@ -14,7 +14,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from dataset.calibration.config import IcpStage, QualityThresholds, RegistrationConfig
+from dataset.calibration.config import (
+    IcpStage,
+    QualityThresholds,
+    RegistrationConfig,
+    RegistrationMethod,
+)
 from dataset.calibration.icp import (
     Bound,
     Level,
@@ -278,7 +283,7 @@ class Attempt:
     T_tls_lidar: np.ndarray
     quality: Quality
     reasons: tuple[str, ...]
-    method: str
+    method: RegistrationMethod
 
     def score(self) -> tuple[bool, float, float]:
         # accepted first, then the most overlap explained, then the smallest residual
@@ -293,7 +298,7 @@ def attempt(
     broad: np.ndarray,
     bound: Bound,
     cfg: RegistrationConfig,
-    method: str,
+    method: RegistrationMethod,
 ) -> Attempt:
     """One start (`bound.T0`) refined by the coarse-to-fine ICP and judged."""
     T, levels = coarse_to_fine(source, broad_levels, broad, bound, cfg)

@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from dataset.calibration.config import RegistrationConfig
+from dataset.calibration.config import RegistrationConfig, RegistrationMethod
 from dataset.calibration.global_search import global_attempts
 from dataset.calibration.icp import Bound, capped, coarse_levels, crop_around, voxel_pyramid
 from dataset.calibration.quality import (
@@ -52,7 +52,7 @@ class Alignment:
     quality: Quality
     accepted: bool
     reasons: tuple[str, ...]
-    method: str
+    method: RegistrationMethod
     candidates: int
     seconds: float
 

@@ -201,7 +201,8 @@ def scanned_movers(
     hit = flat[before, p_in] | flat[after, p_in]
     out[p_in[hit]] = True
     p_out = pixel[~inside]
-    out[p_out[flat.any(axis=0)[p_out]]] = True
+    ever = np.logical_or.reduce(flat, axis=0)  # (H * W,) moved in some frame
+    out[p_out[ever[p_out]]] = True
     return out.reshape(h, w)
 
 

@@ -83,10 +83,11 @@ class ScanView:
         n_el = max(1, math.ceil((el_max - el_min) / step_rad) + 1)
         ia = np.minimum(((az + math.pi) / step_rad).astype(np.int64), n_az - 1)
         ie = np.minimum(((el - el_min) / step_rad).astype(np.int64), n_el - 1)
-        ranges = np.full(n_el * n_az, np.inf, dtype=np.float32)
-        np.minimum.at(ranges, ie * n_az + ia, r.astype(np.float32))
-        ranges = ranges.reshape(n_el, n_az)
-        ranges = ndimage.minimum_filter(ranges, size=3, mode=("nearest", "wrap"))
+        nearest = np.full(n_el * n_az, np.inf, dtype=np.float32)
+        np.minimum.at(nearest, ie * n_az + ia, r.astype(np.float32))
+        ranges = ndimage.minimum_filter(
+            nearest.reshape(n_el, n_az), size=3, mode=("nearest", "wrap")
+        )
         return cls(ranges, float(step_rad), el_min)
 
     def seen_empty(
