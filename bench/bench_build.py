@@ -9,8 +9,9 @@ Captures: --capture folders as given, else one simulated capture per seed of --s
 seeds: tests and the demo use 0, 1, 5 and 7), simulated into --cache (reused when there).
 Rate: all the captures are built into one dataset from scratch, with 1 worker and then 2
 workers of the process pool, --repeat rounds; prints samples/s of each run, the medians and
-the median of the rounds' ratios (target >= 1.7x), and the ceiling of this machine: two
-independent 1-worker builds side by side. The machine's other load moves single runs by 15 %.
+the median of the rounds' ratios (target >= 1.7x), the CPU time per sample beside them, and the
+ceiling of this machine: two independent 1-worker builds side by side (the machine's other
+load moves single runs: compare the ratios of one round).
 Ground truth: every station frame of every capture is made by `dataset.build.
 ground_truth_stages` (the build's own steps) and scored against truth/depth (mean relative
 error, share of leaks off by > 5 %, coverage of the pixels with a true depth within 300 m;
@@ -32,47 +33,43 @@ truth/depth pixel for pixel.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import math
 import multiprocessing
 import os
 import shutil
-import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dataset import render as rd
 from dataset.build import (
-    CALIBRATION_FILE,
     BuildConfig,
-    CaptureCalibration,
-    StationCalibration,
     build_dataset,
     ground_truth_stages,
     load_calibration,
     plan_capture,
 )
+from dataset.calibration import CALIBRATION_FILE, CalibrationFile, StationEntry
+from dataset.render import estimate_angular_step, score_ground_truth, spherical
+from rig.capture import IntrinsicsSpec, open_capture
+from rig.sim.truth import load_truth
 
 STEPS = ("rendered", "seen_through", "dynamic", "motion")
 
 
-def truth_calibration(capture: Path) -> CaptureCalibration:
-    import yaml
-
-    from rig.capture import open_capture
-
-    truth = yaml.safe_load((capture / "truth" / "truth.yaml").read_text())
-    stations = {
-        s["name"]: StationCalibration(s["name"], np.array(s["T_lidar_tls"]), True, "truth")
-        for s in truth["stations"]
-    }
-    return CaptureCalibration(
-        open_capture(capture).intrinsics, np.array(truth["T_cam_lidar"]), stations
+def truth_calibration(capture: Path) -> CalibrationFile:
+    """The simulator's exact camera and station poses, as the calibration a build takes (only
+    the parts the builder reads)."""
+    truth = load_truth(capture)
+    exact = {s.name: StationEntry.model_construct(verdict="accepted", reason="truth",
+                                                  T_lidar_tls=s.T_lidar_tls)
+             for s in truth.stations}  # fmt: skip
+    return CalibrationFile.model_construct(
+        intrinsics=IntrinsicsSpec.from_intrinsics(open_capture(capture).intrinsics),
+        T_cam_lidar=truth.T_cam_lidar,
+        stations=exact,
     )
 
 
@@ -103,8 +100,8 @@ class _ScannerView:
     (one cell = its angular step) is not nearer than the point in any of the 3 x 3 cells."""
 
     def __init__(self, points: np.ndarray) -> None:
-        self.step = rd.estimate_angular_step(points)
-        r, az, el = rd._spherical(points)
+        self.step = estimate_angular_step(points)
+        r, az, el = spherical(points)
         self.el0 = float(el.min())
         self.n_el = math.ceil((float(el.max()) - self.el0) / self.step) + 1
         self.n_az = math.ceil(2 * math.pi / self.step)
@@ -118,7 +115,7 @@ class _ScannerView:
         return ie * self.n_az + ia
 
     def saw(self, points: np.ndarray) -> np.ndarray:
-        r, az, el = rd._spherical(points)
+        r, az, el = spherical(points)
         seen = np.zeros(r.shape, bool)
         for de in (-1, 0, 1):
             for da in (-1, 0, 1):
@@ -141,8 +138,8 @@ def _breakdown(capture: Path, frame: str, stages: dict, task, views: dict) -> di
     xy = unproject_pixels(task.intrinsics, np.column_stack([cols, rows]).astype(np.float64))
     z = truth[rows, cols].astype(np.float64)
     st = task.station
-    T_true = views["truth"].stations[st.name].T_lidar_tls
-    T_cam_tls = views["truth"].T_cam_lidar @ T_true
+    T_true = views["truth"].accepted_stations()[st.name]
+    T_cam_tls = views["truth"].camera()[1] @ T_true
     if st.scan not in views:
         from dataset.tls import read_tls
 
@@ -176,12 +173,11 @@ def _breakdown(capture: Path, frame: str, stages: dict, task, views: dict) -> di
     return out
 
 
-def _extrinsic_error(capture: Path, calib: CaptureCalibration) -> None:
+def _extrinsic_error(capture: Path, calib: CalibrationFile) -> None:
     """calibration.yaml's T_cam_lidar (refined or not) and rig.yaml's, against the truth."""
-    from rig.capture import open_capture
     from rig.geometry import invert, log_se3
 
-    true = truth_calibration(capture).T_cam_lidar
+    true = np.array(load_truth(capture).T_cam_lidar)
 
     def err(T):
         xi = log_se3(np.asarray(T) @ invert(true))
@@ -190,7 +186,7 @@ def _extrinsic_error(capture: Path, calib: CaptureCalibration) -> None:
         )
 
     print(
-        f"  {capture.name}: T_cam_lidar against the truth: {err(calib.T_cam_lidar)} "
+        f"  {capture.name}: T_cam_lidar against the truth: {err(calib.camera()[1])} "
         f"(rig.yaml's: {err(open_capture(capture).T_cam_lidar)})"
     )
 
@@ -206,15 +202,14 @@ def _score_captures(captures, poses: str, workers: int, cfg: BuildConfig) -> Non
                 print(f"  {cap.name}: no {CALIBRATION_FILE} (run: lead-calibrate {cap}): skipped")
                 continue
             calib = load_calibration(cap)
+            assert calib is not None
             if poses == "calibrated":
                 _extrinsic_error(cap, calib)
             if poses == "registered":  # the scans' registration alone, with the true camera
                 exact = truth_calibration(cap)
-                stations = {
-                    n: StationCalibration(n, st.T_lidar_tls, st.accepted, st.verdict)
-                    for n, st in calib.stations.items()
-                }
-                calib = CaptureCalibration(exact.intrinsics, exact.T_cam_lidar, stations)
+                calib = calib.model_copy(
+                    update={"intrinsics": exact.intrinsics, "T_cam_lidar": exact.T_cam_lidar}
+                )
         views["truth"] = truth_calibration(cap)
         views = {k: v for k, v in views.items() if k == "truth"}  # one capture's scans at a time
         tasks = [t for t in plan_capture(cap, cfg, calib).tasks() if t.station is not None]
@@ -224,7 +219,7 @@ def _score_captures(captures, poses: str, workers: int, cfg: BuildConfig) -> Non
         t0 = time.perf_counter()
         by_frame = {t.frame_name: t for t in tasks}
         ctx = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
             results = list(pool.map(_stages, tasks, [cfg] * len(tasks)))
         gts, truths = [], []
         for frame, stages in results:
@@ -232,12 +227,12 @@ def _score_captures(captures, poses: str, workers: int, cfg: BuildConfig) -> Non
             truths.append(np.load(cap / "truth" / "depth" / f"{frame}.npy"))
             for k, v in _breakdown(cap, frame, stages, by_frame[frame], views).items():
                 counts[k] = counts.get(k, 0) + v
-        score = rd.score_ground_truth(np.concatenate(gts), np.concatenate(truths))
+        score = score_ground_truth(np.concatenate(gts), np.concatenate(truths))
         per_station = {}
         for (frame, _), g, tr in zip(results, gts, truths):
             per_station.setdefault(by_frame[frame].station.name, []).append((g, tr))
         stations = ", ".join(
-            f"{name} {rd.score_ground_truth(*map(np.concatenate, zip(*v))).coverage * 100:.1f} %"
+            f"{name} {score_ground_truth(*map(np.concatenate, zip(*v))).coverage * 100:.1f} %"
             for name, v in sorted(per_station.items())
         )
         pooled_gt += gts
@@ -250,7 +245,7 @@ def _score_captures(captures, poses: str, workers: int, cfg: BuildConfig) -> Non
         )
     if not pooled_gt:
         return
-    score = rd.score_ground_truth(np.concatenate(pooled_gt), np.concatenate(pooled_truth))
+    score = score_ground_truth(np.concatenate(pooled_gt), np.concatenate(pooled_truth))
     print(
         f"  all {len(pooled_gt)} frames: mean relative error {score.mean_rel_error * 100:.3f} % "
         f"(target < 0.5 %), leaks > 5 %: {score.leak_fraction * 100:.3f} % (<= 0.5 %), "

@@ -1,4 +1,4 @@
-"""Benchmark of the MEMS-to-TLS alignment (`dataset.registration.align`) against the plain
+"""Benchmark of the MEMS-to-TLS alignment (`dataset.calibration.align`) against the plain
 single-scale Open3D point-to-plane ICP a user would write first, on the same simulated stations
 in one run.
 
@@ -25,6 +25,8 @@ Measured, for both methods on the same inputs:
      also accept the station); the plain ICP's count within 0.1 degree / 5 cm is shown too;
   3. the time to align a scan of --big-points points (a station's scan replicated with 5 mm
      jitter up to that size), and to read it from LAS.
+Times are wall clock with the CPU time of the process beside them (all its threads: Open3D's
+ICP runs several).
 
 The baseline (`plain_icp`): both clouds voxel-downsampled at 0.1 m, target normals from a
 0.3 m / 30-neighbour search, `registration_icp` point-to-plane with one 1.0 m correspondence
@@ -133,18 +135,19 @@ def starts(stations, n: int, trans_m: float, rot_deg: float, seed: int):
 
 
 def run_both(cases):
-    """Per case: (ours: converged, accepted, errors, seconds), (plain: converged, loose, errors, seconds)."""
+    """Per case: (station, our alignment, our errors, our seconds, plain errors, plain seconds,
+    our CPU seconds, plain CPU seconds)."""
     rows = []
     for st, T0 in cases:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         T, a = ours(st.mems, st.tls, T0)
-        t_ours = time.perf_counter() - t
+        t_ours, c_ours = time.perf_counter() - t, time.process_time() - c
         e_ours = errors(T, st.T_true)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         T_plain = plain_icp(st.mems, st.tls, T0)
-        t_plain = time.perf_counter() - t
+        t_plain, c_plain = time.perf_counter() - t, time.process_time() - c
         e_plain = errors(T_plain, st.T_true)
-        rows.append((st, a, e_ours, t_ours, e_plain, t_plain))
+        rows.append((st, a, e_ours, t_ours, e_plain, t_plain, c_ours, c_plain))
         ok = a.accepted and e_ours[0] < TOL_DEG and e_ours[1] < TOL_M
         print(f"  {st.name}: ours {e_ours[0]:.4f} deg {e_ours[1] * 1000:.2f} mm "
               f"{'ok' if ok else 'FAIL ' + a.reason[:60]} ({t_ours:.1f} s, {a.method}) | plain "
@@ -153,9 +156,9 @@ def run_both(cases):
 
 
 def counts(rows):
-    ours_ok = sum(a.accepted and e[0] < TOL_DEG and e[1] < TOL_M for _, a, e, _, _, _ in rows)
-    plain_ok = sum(e[0] < TOL_DEG and e[1] < TOL_M for *_, e, _ in rows)
-    plain_loose = sum(e[0] < LOOSE_DEG and e[1] < LOOSE_M for *_, e, _ in rows)
+    ours_ok = sum(a.accepted and e[0] < TOL_DEG and e[1] < TOL_M for _, a, e, *_ in rows)
+    plain_ok = sum(r[4][0] < TOL_DEG and r[4][1] < TOL_M for r in rows)
+    plain_loose = sum(r[4][0] < LOOSE_DEG and r[4][1] < LOOSE_M for r in rows)
     return ours_ok, plain_ok, plain_loose
 
 
@@ -186,11 +189,11 @@ def time_big(station: Station, n: int, out: Path):
     T, a = ours(station.mems, scan.points, station.T_init)
     t_ours, cpu_ours = time.perf_counter() - t, time.process_time() - c
     e = errors(T, station.T_true)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     plain_icp(station.mems, scan.points, station.T_init)
-    t_plain = time.perf_counter() - t
+    t_plain, cpu_plain = time.perf_counter() - t, time.process_time() - c
     path.unlink()
-    return len(scan), t_read, t_ours, cpu_ours, t_plain, e, a
+    return len(scan), t_read, t_ours, cpu_ours, t_plain, cpu_plain, e, a
 
 
 def main() -> None:
@@ -220,10 +223,10 @@ def main() -> None:
         print(f"5. a {args.big_points:,}-point scan:", flush=True)
         big = time_big(stations[0], args.big_points, args.out)
 
-    rot_o = np.array([e[0] for _, _, e, _, _, _ in guess])
-    tr_o = np.array([e[1] for _, _, e, _, _, _ in guess]) * 1000
-    rot_p = np.array([e[0] for *_, e, _ in guess])
-    tr_p = np.array([e[1] for *_, e, _ in guess]) * 1000
+    rot_o = np.array([r[2][0] for r in guess])
+    tr_o = np.array([r[2][1] for r in guess]) * 1000
+    rot_p = np.array([r[4][0] for r in guess])
+    tr_p = np.array([r[4][1] for r in guess]) * 1000
     c_guess, c_wide, c_far = counts(guess), counts(wide), counts(far)
     print(f"load average during the run (1, 5, 15 min): {os.getloadavg()}")
     t_o = np.median([r[3] for r in guess])
@@ -244,11 +247,16 @@ def main() -> None:
     print(
         line.format("time per station, median (s)", f"{t_o:.1f}", f"{t_p:.1f}", f"{t_p / t_o:.2f}")
     )
+    c_o, c_p = np.median([r[6] for r in guess]), np.median([r[7] for r in guess])
+    print(
+        line.format("  (its CPU time, median (s))", f"{c_o:.1f}", f"{c_p:.1f}", f"{c_p / c_o:.2f}")
+    )
     if big is not None:
-        n, t_read, t_ours, cpu_ours, t_plain, e_big, a_big = big
+        n, t_read, t_ours, cpu_ours, t_plain, cpu_plain, e_big, a_big = big
         print(line.format(f"align a {n:,}-point scan (s)", f"{t_ours:.1f}", f"{t_plain:.1f}",
                           f"{t_plain / t_ours:.2f}"))  # fmt: skip
-        print(line.format("  (its CPU time, all threads (s))", f"{cpu_ours:.1f}", "", ""))
+        print(line.format("  (its CPU time, all threads (s))", f"{cpu_ours:.1f}", f"{cpu_plain:.1f}",
+                          f"{cpu_plain / cpu_ours:.2f}"))  # fmt: skip
         print(line.format("  (its error: deg / mm; verdict)", f"{e_big[0]:.4f} / {e_big[1] * 1000:.2f}",
                           "accepted" if a_big.accepted else a_big.reason[:20], ""))  # fmt: skip
         print(line.format("read it from LAS (s)", f"{t_read:.1f}", "", ""))

@@ -4,22 +4,18 @@
 
 Points are spread over a frustum slightly wider than a 1536 x 1024 camera (41.3 x 31.3 degrees,
 the paper's FLIR camera) at 1-300 m, so ~85 % land in the image. Open3D runs with depth_scale=1
-and a large depth_max (its defaults clip at 3 m). Prints points/s of both, their ratio, and
-that the two depth images agree, with the CPU time of each next to its wall time (on a
-shared machine the wall time includes waiting for a core). Also times the full ground-truth
-renderer on the same points.
+and a large depth_max (its defaults clip at 3 m). Prints points/s of both and their ratio (by
+wall time and by CPU time), that the two depth images agree, and the CPU time of each next to
+its wall time (on a shared machine the wall time includes waiting for a core). Also times the
+full ground-truth renderer (`dataset.render.render_ground_truth`) on the same points.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dataset.render import render_ground_truth, zbuffer
 from rig.camera import Intrinsics
@@ -107,7 +103,10 @@ def main() -> None:
         f"open3d project_to_depth_image: {t_o3d * 1e3:8.1f} ms  {rate_o3d / 1e6:7.1f} M points/s "
         f"{_cpu(o3d_render, n)}"
     )
-    print(f"ratio (ours / open3d): {rate_ours / rate_o3d:.2f}x")
+    cpu_ratio = _CPU[id(o3d_render)] / _CPU[id(ours_fn)]
+    print(
+        f"ratio (ours / open3d): {rate_ours / rate_o3d:.2f}x by wall time, {cpu_ratio:.2f}x by CPU"
+    )
     both = (ours > 0) & (theirs > 0)
     agree = np.mean(np.abs(ours[both] - theirs[both]) <= 1e-3 * ours[both])
     print(
@@ -117,10 +116,14 @@ def main() -> None:
     )
 
     spacing = np.float32(300.0 * np.radians(0.02))  # a TLS 0.02 degree grid at 300 m
-    t_gt, _ = _best(lambda: render_ground_truth(intr, pts, spacing), 1)
+
+    def gt_fn():
+        return render_ground_truth(intr, pts, spacing)
+
+    t_gt, _ = _best(gt_fn, 1)
     print(
         f"render_ground_truth (splats + visibility + fits): {t_gt:.2f} s "
-        f"({args.points / t_gt / 1e6:.1f} M points/s)"
+        f"({args.points / t_gt / 1e6:.1f} M points/s) {_cpu(gt_fn, n)}"
     )
 
 
