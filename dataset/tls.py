@@ -7,8 +7,8 @@ geo-referenced with 6-7 digit coordinates, which float32 would round to centimet
 Formats: LAS and LAZ (laspy with the lazrs backend), E57 (pye57), PLY and PCD (header and
 payload decoded here with numpy; compressed PCD through Open3D), PTX and ASCII XYZ (hand
 parsers). Open3D's own PLY/PCD readers return a silently wrong cloud on truncated or garbled
-files (they only log a warning, measured with open3d 0.20), which is why they are not trusted
-with the plain encodings. Any unreadable file raises `ScanFormatError` with a one-line message.
+files (they only log a warning), which is why they are not trusted with the plain encodings.
+Any unreadable file raises `ScanFormatError` with a one-line message.
 """
 
 from __future__ import annotations
@@ -429,7 +429,7 @@ def _line_at(data: bytes, pos: int) -> bytes:
 def _parse_table(
     path: Path, body: bytes, ncol: int, count: int | None, delimiter: str
 ) -> np.ndarray:
-    """Parse ASCII rows of `ncol` numbers (numpy's C parser, ~3 s per 10 M rows); check `count`."""
+    """Parse ASCII rows of `ncol` numbers (numpy's C parser: vectorised); check `count`."""
     if not body.strip():
         raise ScanFormatError(f"{path}: no point rows after the header")
     text = io.StringIO(body.decode("ascii", errors="replace"))

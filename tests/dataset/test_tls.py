@@ -359,19 +359,19 @@ def test_ptx_with_only_no_returns(tmp_path):
         read_tls(tmp_path / "void.ptx")
 
 
-def test_bad_xyz_rows(tmp_path):
-    (tmp_path / "a.xyz").write_text("1 2 3 4\n5 6 7 8\n9 x 11 12\n")
-    with pytest.raises(ScanFormatError, match="bad point row"):
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("1 2 3 4\n5 6 7 8\n9 x 11 12\n", "bad point row"),
+        ("1 2\n3 4\n", "need at least x y z, found 2"),
+        ("1 2 3 4\n5 6 7\n", "bad point row"),
+        ("// X Y Z\n", "no point rows"),
+    ],
+)
+def test_bad_xyz_rows(tmp_path, text, match):
+    (tmp_path / "a.xyz").write_text(text)
+    with pytest.raises(ScanFormatError, match=match):
         read_tls(tmp_path / "a.xyz")
-    (tmp_path / "b.xyz").write_text("1 2\n3 4\n")
-    with pytest.raises(ScanFormatError, match="need at least x y z, found 2"):
-        read_tls(tmp_path / "b.xyz")
-    (tmp_path / "c.xyz").write_text("1 2 3 4\n5 6 7\n")
-    with pytest.raises(ScanFormatError, match="bad point row"):
-        read_tls(tmp_path / "c.xyz")
-    (tmp_path / "d.xyz").write_text("// X Y Z\n")
-    with pytest.raises(ScanFormatError, match="no point rows"):
-        read_tls(tmp_path / "d.xyz")
 
 
 def test_non_finite_points_are_dropped(tmp_path):
