@@ -7,8 +7,8 @@ geo-referenced with 6-7 digit coordinates, which float32 would round to centimet
 Formats: LAS and LAZ (laspy with the lazrs backend), E57 (pye57), PLY and PCD (header and
 payload decoded here with numpy; compressed PCD through Open3D), PTX and ASCII XYZ (hand
 parsers). Open3D's own PLY/PCD readers return a silently wrong cloud on truncated or garbled
-files (they only log a warning, measured with open3d 0.20), which is why they are not trusted
-with the plain encodings. Any unreadable file raises `ScanFormatError` with a one-line message.
+files (they only log a warning), which is why they are not trusted with the plain encodings.
+Any unreadable file raises `ScanFormatError` with a one-line message.
 """
 
 from __future__ import annotations
@@ -161,7 +161,7 @@ _PLY_TYPES = {
     "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }  # fmt: skip
-_PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
+_PLY_FORMATS = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": ">"}  # byte order
 
 
 @dataclass(frozen=True)
@@ -301,7 +301,7 @@ def _read_pcd_open3d(path: Path, count: int) -> TlsScan:
     """LZF-compressed PCD: Open3D decodes it and returns an empty cloud when that fails."""
     import open3d as o3d
 
-    cloud = o3d.t.io.read_point_cloud(str(path))
+    cloud = o3d.t.io.read_point_cloud(path)
     got = 0 if "positions" not in cloud.point else int(cloud.point.positions.shape[0])
     if got != count:
         raise ScanFormatError(f"{path}: compressed PCD announces {count} points, decoded {got}")
@@ -429,7 +429,7 @@ def _line_at(data: bytes, pos: int) -> bytes:
 def _parse_table(
     path: Path, body: bytes, ncol: int, count: int | None, delimiter: str
 ) -> np.ndarray:
-    """Parse ASCII rows of `ncol` numbers (numpy's C parser, ~3 s per 10 M rows); check `count`."""
+    """Parse ASCII rows of `ncol` numbers (numpy's C parser: vectorised); check `count`."""
     if not body.strip():
         raise ScanFormatError(f"{path}: no point rows after the header")
     text = io.StringIO(body.decode("ascii", errors="replace"))

@@ -6,13 +6,12 @@ camera frame; by default its rotation part only):
 - "mi" (default): the mutual information between the scan's reflectance and the image's grey
   levels at the scan points the camera sees (Pandey et al., AAAI 2012), coarse to fine over
   blurred copies of the image. Both see the same materials, so the statistical dependence is
-  sharpest where every point samples its own surface: on the simulated demo streets (seeds
-  11-15) it brings pitch and yaw from a 0.1 degree error to within 0.035 degree (a third of a
-  pixel); roll, which moves pixels least, is its weak axis (0.01 to 0.14 degree left).
+  sharpest where every point samples its own surface. Roll, which moves pixels least, is its
+  weak axis.
 - "edges": depth edges of the scan (the near side of each jump, rendered at the starting
   extrinsic) against an attraction map exp(-d / tau) of the image's Canny edges (the edge
   alignment of Levinson & Thrun, RSS 2013). It needs no reflectance, and is what a scan without
-  intensity gets, but its own bias is ~0.1 degree at 480 px.
+  intensity gets, but it has a bias of its own.
 The uncertainty is the spread of the optimum over bootstrap resamples of the points. The
 refinement is applied only when it raises the score by more than `gain_to_apply` and its spread
 stays within `max_std_deg`.
@@ -21,15 +20,14 @@ stays within `max_std_deg`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from dataset.calibration.config import RefineConfig
+from dataset.calibration.qa import NEAR_M, inverse_depth_image
 from dataset.errors import DatasetError
-from dataset.qa import inverse_depth_image
-from dataset.render import zbuffer
+from dataset.render.zbuffer import project_to_pixels, zbuffer
 from rig.camera import Intrinsics, project
 from rig.geometry import (
     exp_se3,
@@ -39,60 +37,6 @@ from rig.geometry import (
     transform_points,
     translation_error_m,
 )
-
-
-class RefineConfig(BaseModel):
-    """How --refine-extrinsic searches. Pixels unless said otherwise."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    canny_low: int = Field(default=40, ge=0)
-    canny_high: int = Field(default=120, ge=1)
-    blur_px: float = Field(default=1.0, ge=0)
-    attraction_px: float = Field(default=2.0, gt=0)  # tau of exp(-d / tau)
-    depth_jump: float = Field(default=0.1, gt=0)  # relative jump that makes a depth edge
-    splat_px: int = Field(default=1, ge=0)
-    step_deg: float = Field(default=0.3, gt=0)  # Nelder-Mead's first simplex
-    step_m: float = Field(default=0.02, gt=0)
-    # "rotation": translation stays as measured (edges of far structures barely see it);
-    # "full": all six degrees of freedom
-    dof: Literal["rotation", "full"] = "rotation"
-    max_evaluations: int = Field(default=600, ge=10)
-    bootstrap: int = Field(default=8, ge=2)
-    # relative score gain to apply it (None: the method's own, see `gain_to_apply`). The edge
-    # score's own bias is ~0.1 degree (simulated 480 px images), so its smaller gains come from
-    # a good extrinsic and are left alone.
-    min_gain: float | None = Field(default=None, ge=0)
-    max_edge_points: int = Field(default=20_000, ge=100)
-    method: Literal["mi", "edges"] = "mi"
-    # mutual information: (image blur sigma px, Nelder-Mead's first step deg) per level, coarse
-    # to fine; the reflectance and grey-level histogram bins; the scan points scored per frame
-    mi_levels: tuple[tuple[float, float], ...] = ((4.0, 1.0), (1.5, 0.3), (0.0, 0.1))
-    mi_bins: int = Field(default=32, ge=4, le=256)
-    mi_max_range_m: float = Field(default=300.0, gt=0)
-    mi_max_points: int = Field(default=200_000, ge=100)
-    # an optimum that moves by more than this over bootstrap resamples (one sigma, any axis) is
-    # not trusted, whatever its gain
-    max_std_deg: float = Field(default=0.3, gt=0)
-    seed: int = 0
-
-    @model_validator(mode="after")
-    def _levels(self) -> RefineConfig:
-        if not self.mi_levels or any(b < 0 or st <= 0 for b, st in self.mi_levels):
-            raise ValueError(
-                f"mi_levels must be (blur_px >= 0, step_deg > 0) pairs, got {self.mi_levels}"
-            )
-        return self
-
-    @property
-    def gain_to_apply(self) -> float:
-        """min_gain, or the method's own. MI: any gain. Its optimum is the estimate; no gain
-        threshold tells a good start from a bad one, since from the true extrinsic the MI still
-        gains 0.3-0.9 % (its own bias, <= 0.04 degree) and from a 0.1 degree error 0.8-7.4 %
-        (simulated demo streets, seeds 11-13)."""
-        if self.min_gain is not None:
-            return self.min_gain
-        return 0.0 if self.method == "mi" else 0.10
 
 
 @dataclass(frozen=True)
@@ -138,33 +82,33 @@ class Refinement:
 
     @property
     def delta_rotation_deg(self) -> float:
-        return rotation_angle_deg(self.T_cam_lidar_refined, self.T_cam_lidar_before)
+        return float(rotation_angle_deg(self.T_cam_lidar_refined, self.T_cam_lidar_before))
 
     @property
     def delta_translation_m(self) -> float:
-        return translation_error_m(self.T_cam_lidar_refined, self.T_cam_lidar_before)
+        return float(translation_error_m(self.T_cam_lidar_refined, self.T_cam_lidar_before))
 
 
 def attraction_map(image: np.ndarray, cfg: RefineConfig) -> np.ndarray:
     """exp(-d / tau) of the distance d (pixels) to the image's nearest Canny edge."""
     grey = _grey(image).astype(np.uint8)
-    if cfg.blur_px > 0:
-        grey = cv2.GaussianBlur(grey, (0, 0), cfg.blur_px)
-    edges = cv2.Canny(grey, cfg.canny_low, cfg.canny_high)
+    blurred = cv2.GaussianBlur(grey, (0, 0), cfg.blur_px) if cfg.blur_px > 0 else grey
+    edges = cv2.Canny(blurred, cfg.canny_low, cfg.canny_high)
     dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 5)
     return np.exp(-dist / cfg.attraction_px).astype(np.float32)
 
 
-def _in_image(intrinsics: Intrinsics, points_cam: np.ndarray):
-    """The projection of points (N, 3), camera frame, and which land in the image: their
-    indices (M,) and nearest pixel's column u and row v (M,) int64."""
-    proj = project(intrinsics, points_cam)
-    pix = np.round(proj.uv)
-    ok = np.isfinite(pix).all(axis=1)
-    w, h = intrinsics.size
-    ok[ok] &= (pix[ok, 0] >= 0) & (pix[ok, 0] < w) & (pix[ok, 1] >= 0) & (pix[ok, 1] < h)
-    idx = np.flatnonzero(ok)
-    return proj, idx, pix[idx, 0].astype(np.int64), pix[idx, 1].astype(np.int64)
+def _in_image(
+    intrinsics: Intrinsics, points_cam: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The points (N, 3) (camera frame, projected in float64, at least `NEAR_M` away) that
+    land in the image: their indices (M,), depths z (M,) and pixel's column u and row v (M,)
+    int64."""
+    pp = project_to_pixels(
+        intrinsics, np.asarray(points_cam, np.float64), z_min=NEAR_M, z_max=np.inf
+    )
+    v, u = np.divmod(pp.pixel.astype(np.int64), intrinsics.width)
+    return pp.source, pp.z, u, v
 
 
 def depth_edges(points_lidar, intrinsics: Intrinsics, T_cam_lidar, cfg: RefineConfig):
@@ -180,9 +124,9 @@ def depth_edges(points_lidar, intrinsics: Intrinsics, T_cam_lidar, cfg: RefineCo
     both = (inv > 0) & (far < empty)
     jump = np.zeros_like(inv)
     jump[both] = 1.0 - far[both] / inv[both]
-    proj, idx, u, v = _in_image(intrinsics, cam)
+    idx, z, u, v = _in_image(intrinsics, cam)
     # visible: the point is the one the z-buffer kept (within 1 %)
-    visible = np.abs(1.0 / proj.z[idx] - inv[v, u]) <= 0.01 * inv[v, u]
+    visible = np.abs(1.0 / z - inv[v, u]) <= 0.01 * inv[v, u]
     strong = jump[v, u] >= cfg.depth_jump
     keep = idx[visible & strong]
     return points_lidar[keep], np.clip(jump[v, u][visible & strong], 0, 1)
@@ -205,8 +149,8 @@ def seen_points(points_lidar, intrinsics: Intrinsics, T_cam_lidar, max_range_m: 
     refinement tries."""
     cam = transform_points(T_cam_lidar, points_lidar).astype(np.float32)
     zb = zbuffer(intrinsics, cam, z_min=0.5, z_max=max_range_m)
-    proj, idx, u, v = _in_image(intrinsics, cam)
-    z, nearest = proj.z[idx], zb[v, u]
+    idx, z, u, v = _in_image(intrinsics, cam)
+    nearest = zb[v, u]
     return idx[(z <= max_range_m) & (np.abs(z - nearest) <= 0.01 * nearest)]
 
 
@@ -338,12 +282,12 @@ def _maximise(frames, intrinsics, T0, cfg: RefineConfig, picks=None, fine_only=F
         levels = list(enumerate(cfg.mi_levels))
         for k, (_, step_deg) in levels[-1:] if fine_only else levels:
 
-            def cost(x, k=k, T=T):
+            def mi_cost(x, k=k, T=T):
                 return -mi_score(frames, intrinsics, exp_se3(twist(x)) @ T, picks, k, cfg.mi_bins)
 
-            # 1e-5 rad is 0.0006 degree; MI moves by ~1e-3 per 0.01 degree near its peak
+            # 1e-5 rad is 0.0006 degree, far below what the score can tell apart
             x = _nelder_mead(
-                cost, 6 if full else 3, steps(step_deg), cfg.max_evaluations, 1e-5, 1e-5
+                mi_cost, 6 if full else 3, steps(step_deg), cfg.max_evaluations, 1e-5, 1e-5
             )
             T = exp_se3(twist(x)) @ T
         return T
