@@ -40,7 +40,8 @@ def ip_basic(
     """
     if depth.ndim != 2:
         raise ModelError(f"ip_basic expects an (H, W) depth map, got shape {depth.shape}")
-    d = np.asarray(depth, dtype=np.float32).copy()
+    # The OpenCV stubs type their results loosely (any numeric dtype).
+    d: np.ndarray = np.asarray(depth, dtype=np.float32).copy()
     d[~np.isfinite(d)] = 0
     if max_depth is None:
         max_depth = max(100.0, 1.01 * float(d.max(initial=0.0)))
@@ -54,7 +55,8 @@ def ip_basic(
         has = d > EMPTY
         top = has.argmax(axis=0)  # first filled row of each column
         top_val = d[top, np.arange(d.shape[1])]
-        fill = (np.arange(d.shape[0])[:, None] < top[None, :]) & has.any(axis=0)[None, :]
+        filled = np.asarray(has.any(axis=0))  # columns with any value
+        fill = (np.arange(d.shape[0])[:, None] < top[None, :]) & filled[None, :]
         d = np.where(fill, top_val[None, :], d).astype(np.float32)
         empty = d < EMPTY
         d[empty] = cv2.dilate(d, FULL_KERNEL_31)[empty]

@@ -11,6 +11,7 @@ from a global RNG, so a resumed run sees exactly the batches an uninterrupted on
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from typing import Any, Protocol
@@ -19,31 +20,76 @@ import cv2
 import numpy as np
 import torch
 
+from dataset.store import DatasetReader
 from model.errors import ModelError
+
+
+class SampleOrigin(Protocol):
+    """Where a sample comes from (`dataset.store.SourceRecord`): the evaluation groups the
+    near-duplicate frames of one capture's station."""
+
+    @property
+    def capture(self) -> str: ...
+
+    @property
+    def station(self) -> str | None: ...
 
 
 class SampleRecord(Protocol):
     """The manifest fields model/ reads (`dataset.store.SampleRecord`)."""
 
-    id: str
-    split: str
-    resampling: str | None  # KITTI resampling mode (center | sparse | random | bottom) or None
-    prev_image: str | None  # the t-1 / t+1 frames' paths, None where the drive has none
-    next_image: str | None
-    # metres driven t-1 -> t and t -> t+1 (GNSS), each None where unknown; optional attribute
-    travel_m: tuple[float | None, float | None] | None
+    @property
+    def id(self) -> str: ...
+
+    @property
+    def split(self) -> str: ...
+
+    @property
+    def resampling(self) -> str | None:
+        """KITTI resampling mode (center | sparse | random | bottom) or None."""
+
+    @property
+    def prev_image(self) -> str | None:
+        """The t-1 frame's path (and `next_image` the t+1 one's), None where the drive has none."""
+
+    @property
+    def next_image(self) -> str | None: ...
+
+    @property
+    def travel_m(self) -> tuple[float | None, float | None] | None:
+        """Metres driven t-1 -> t and t -> t+1 (GNSS), each None where unknown; a record
+        without the attribute counts as unknown (`record_travel`)."""
+
+    @property
+    def source(self) -> SampleOrigin: ...
 
 
 class FrameSample(Protocol):
-    """What model/ reads from a dataset sample (`dataset.store.Sample`)."""
+    """What model/ reads from a dataset sample (`dataset.store.Sample`): image (H, W, 3) uint8
+    RGB; partial_depth (H, W) float32 metres, 0 = no measurement; gt (H, W) float32 metres,
+    0 = invalid, or None; prev_image, next_image the t-1 and t+1 frames like image, or None;
+    K (3, 3) pixels (images are used as stored: undistorted by the builder)."""
 
-    image: np.ndarray  # (H, W, 3) uint8 RGB
-    partial_depth: np.ndarray  # (H, W) float32 metres, 0 = no measurement
-    gt: np.ndarray | None  # (H, W) float32 metres, 0 = invalid
-    prev_image: np.ndarray | None  # t-1, (H, W, 3) uint8
-    next_image: np.ndarray | None  # t+1
-    K: np.ndarray  # (3, 3) pixels (images are used as stored: undistorted by the builder)
-    record: SampleRecord
+    @property
+    def image(self) -> np.ndarray: ...
+
+    @property
+    def partial_depth(self) -> np.ndarray: ...
+
+    @property
+    def gt(self) -> np.ndarray | None: ...
+
+    @property
+    def prev_image(self) -> np.ndarray | None: ...
+
+    @property
+    def next_image(self) -> np.ndarray | None: ...
+
+    @property
+    def K(self) -> np.ndarray: ...
+
+    @property
+    def record(self) -> SampleRecord: ...
 
 
 class SampleSource(Protocol):
@@ -216,8 +262,12 @@ class FrameDataset(torch.utils.data.Dataset):
 def record_travel(record: SampleRecord) -> tuple[float, float]:
     """A record's (t-1 -> t, t -> t+1) metres driven, NaN where unknown (records of sources
     that do not carry `travel_m` included)."""
-    travel = getattr(record, "travel_m", None) or (None, None)
-    return tuple(float("nan") if d is None else float(d) for d in travel)
+    before, after = getattr(record, "travel_m", None) or (None, None)
+
+    def metres(d: float | None) -> float:
+        return float("nan") if d is None else float(d)
+
+    return metres(before), metres(after)
 
 
 def collate(items: list[dict[str, Any]]) -> Batch:
@@ -305,8 +355,6 @@ def with_neighbours(source: SampleSource) -> SampleSource:
     return source if len(keep) == len(records) else SubsetSource(source, keep)
 
 
-def open_split(ds, split: str) -> SampleSource:
-    """The samples of one split of a dataset folder (`dataset.store.DatasetReader`)."""
-    from dataset.store import DatasetReader
-
+def open_split(ds: str | os.PathLike[str], split: str) -> DatasetReader:
+    """The samples of one split of a dataset folder (a `SampleSource` with its records)."""
     return DatasetReader(ds, split)

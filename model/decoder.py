@@ -53,19 +53,18 @@ class DepthDecoder(nn.Module):
             self.up0.append(ConvBlock(cin, num_ch_dec[i]))
             skip = num_ch_enc[i - 1] if i > 0 else self.full_skip
             self.up1.append(ConvBlock(num_ch_dec[i] + skip, num_ch_dec[i]))
+        heads = {s: nn.Conv2d(num_ch_dec[s], 1, 3) for s in self.scales}
         self.dispconv = nn.ModuleDict(
-            {
-                str(s): nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(num_ch_dec[s], 1, 3))
-                for s in self.scales
-            }
+            {str(s): nn.Sequential(nn.ReflectionPad2d(1), conv) for s, conv in heads.items()}
         )
         if init_disp is not None:
             # Start the sigmoid at `init_disp` instead of 0.5 (= twice min_depth): a network
             # held to metric depth by the partial-depth loss otherwise spends its first
             # thousands of steps walking the logit from 0 to about -6.
             p = min(max(float(init_disp), 1e-4), 1 - 1e-4)
-            for head in self.dispconv.values():
-                nn.init.constant_(head[1].bias, math.log(p / (1 - p)))
+            for conv in heads.values():
+                if conv.bias is not None:
+                    nn.init.constant_(conv.bias, math.log(p / (1 - p)))
 
     def forward(
         self,
@@ -88,7 +87,7 @@ class DepthDecoder(nn.Module):
             x = F.interpolate(x, size=tuple(size), mode="nearest")
             if i > 0:
                 x = torch.cat([x, features[i - 1]], dim=1)
-            elif self.full_skip:
+            elif full is not None and self.full_skip:
                 x = torch.cat([x, full], dim=1)
             x = self.up1[k](x)
             if i in self.scales:

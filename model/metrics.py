@@ -249,7 +249,7 @@ def aggregate_bins(
     bin over the images that have pixels in it; NaN and 0 where none has)."""
     out: dict[str, dict[str, float]] = {}
     for name in bins:
-        rows = [s[name] for s in scores if s[name] is not None]
+        rows = [r for s in scores if (r := s[name]) is not None]
         agg = {k: float(np.mean([r[k] for r in rows])) if rows else math.nan for k in METRICS}
         agg["n_images"] = len(rows)
         out[name] = agg
@@ -355,15 +355,13 @@ def paired_difference(
         )
     if metric not in METRICS:
         raise ModelError(f"metric must be one of {METRICS}, got {metric!r}")
-    keep = [
-        i
-        for i in range(len(a))
-        if a[i][region][range_bin] is not None and b[i][region][range_bin] is not None
-    ]
+    pairs = [(i, a[i][region][range_bin], b[i][region][range_bin]) for i in range(len(a))]
+    scored = [(i, ai, bi) for i, ai, bi in pairs if ai is not None and bi is not None]
+    keep = [i for i, _, _ in scored]
     no_interval = {"ci_low": math.nan, "ci_high": math.nan}
     if not keep:
         return {"diff": math.nan, **no_interval, "n_images": 0, "n_groups": 0}
-    d = np.array([b[i][region][range_bin][metric] - a[i][region][range_bin][metric] for i in keep])
+    d = np.array([bi[metric] - ai[metric] for _, ai, bi in scored])
     _, g = np.unique([groups[i] for i in keep], return_inverse=True)
     sums, counts = np.bincount(g, weights=d), np.bincount(g).astype(np.float64)
     out = {"diff": float(d.mean()), "n_images": len(keep), "n_groups": int(sums.size)}

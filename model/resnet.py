@@ -84,7 +84,7 @@ def _shortcut(cin: int, cout: int, stride: int) -> nn.Module:
 
 
 # Depth -> (block type, blocks per layer): the two variants the paper reports (Tab. 1, res18/res50).
-ARCHITECTURES: dict[int, tuple[type[nn.Module], tuple[int, int, int, int]]] = {
+ARCHITECTURES: dict[int, tuple[type[BasicBlock | Bottleneck], tuple[int, int, int, int]]] = {
     18: (BasicBlock, (2, 2, 2, 2)),
     50: (Bottleneck, (3, 4, 6, 3)),
 }

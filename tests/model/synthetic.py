@@ -12,28 +12,40 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class SynthRecord:
-    """The manifest fields `model.data.SampleRecord` reads."""
-
-    id: str
-    split: str = "train"
-    resampling: str | None = None
-    travel_m: tuple[float | None, float | None] | None = None  # metres to t-1 and t+1
+from dataset.store import IntrinsicsRecord, Sample, SampleRecord, SourceRecord
 
 
-@dataclass(frozen=True)
-class SynthSample:
-    """The attributes `model.data.FrameSample` reads."""
-
-    image: np.ndarray
-    partial_depth: np.ndarray
-    gt: np.ndarray | None
-    prev_image: np.ndarray | None
-    next_image: np.ndarray | None
-    K: np.ndarray
-    record: SynthRecord
+def synth_record(
+    sid: str,
+    K: np.ndarray | None = None,
+    size: tuple[int, int] = (64, 96),
+    split: str = "train",
+    mode: str | None = "center",
+    travel: tuple[float | None, float | None] | None = None,
+    capture: str = "synthetic",
+    frame: str = "000",
+    has_gt: bool = False,
+) -> SampleRecord:
+    """A manifest line (`dataset.store.SampleRecord`) of a synthetic sample: its files under
+    images/, partial/ and gt/ named after the id, its neighbours `<id>_prev` and `<id>_next`."""
+    height, width = size
+    K = intrinsics(height, width) if K is None else K
+    intr = IntrinsicsRecord(
+        width=width, height=height, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]
+    )
+    return SampleRecord(
+        id=sid,
+        split=split,
+        image=f"images/{capture}/{sid}.png",
+        partial_depth=f"partial/{sid}.tif",
+        gt=f"gt/{sid}.tif" if has_gt else None,
+        prev_image=f"images/{capture}/{sid}_prev.png",
+        next_image=f"images/{capture}/{sid}_next.png",
+        intrinsics=intr,
+        source=SourceRecord(kind="lead", capture=capture, frame=frame),
+        resampling=mode,
+        travel_m=travel,
+    )
 
 
 def _texture(
@@ -170,21 +182,24 @@ class SynthSource:
             for f in range(frames):
                 self.items.append((scene, 1.0 + f * step, seed))
         self.height, self.width, self.step, self.mode = height, width, step, mode
-        self._cache: dict[int, SynthSample] = {}
+        self._cache: dict[int, Sample] = {}
 
     def __len__(self) -> int:
         return len(self.items)
 
-    def sample(self, i: int) -> SynthSample:
+    def sample(self, i: int) -> Sample:
         if i not in self._cache:
             scene, z, seed = self.items[i]
             img, gt = render(scene, self.K, self.height, self.width, z)
             prev, _ = render(scene, self.K, self.height, self.width, z - self.step)
             nxt, _ = render(scene, self.K, self.height, self.width, z + self.step)
-            rec = SynthRecord(f"s{seed}_{i:04d}", "train", self.mode, (self.step, self.step))
-            self._cache[i] = SynthSample(
-                img, partial_from_gt(gt, self.mode), gt, prev, nxt, self.K.copy(), rec
+            size = (self.height, self.width)
+            rec = synth_record(
+                f"s{seed}_{i:04d}", self.K, size, mode=self.mode, travel=(self.step, self.step)
             )
+            intr = rec.intrinsics.intrinsics()
+            partial = partial_from_gt(gt, self.mode)
+            self._cache[i] = Sample(img, partial, gt, prev, nxt, self.K.copy(), intr, rec)
         return self._cache[i]
 
 
@@ -203,24 +218,12 @@ def write_dataset(
     metres driven to the neighbours (`travel_m`)."""
     from pathlib import Path
 
-    from dataset.store import (
-        IntrinsicsRecord,
-        ManifestWriter,
-        SampleRecord,
-        SourceRecord,
-        encode_png,
-        init_dataset,
-        write_depth,
-        write_splits,
-    )
+    from dataset.store import ManifestWriter, encode_png, init_dataset, write_depth, write_splits
     from rig.files import atomic_write
 
     ds = Path(ds)
     init_dataset(ds)
     K = intrinsics(height, width)
-    intr = IntrinsicsRecord(
-        width=width, height=height, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]
-    )
     records = []
     with ManifestWriter(ds) as writer:
         for split, seeds in (("train", train_seeds), ("test", test_seeds)):
@@ -230,31 +233,25 @@ def write_dataset(
                 for f in range(frames):
                     z = 1.0 + f * step
                     sid = f"{split}_s{seed}_f{f:03d}"
-                    img, gt = render(scene, K, height, width, z)
-                    paths = {}
-                    for tag, dz in (("prev", -step), ("next", step)):
-                        im, _ = render(scene, K, height, width, z + dz)
-                        paths[tag] = f"images/s{seed}/{sid}_{tag}.png"
-                        atomic_write(ds / paths[tag], encode_png(im), fsync=False)
-                    atomic_write(ds / f"images/s{seed}/{sid}.png", encode_png(img), fsync=False)
-                    write_depth(ds / f"partial/{sid}.tif", partial_from_gt(gt, mode), fsync=False)
-                    if split == "test":
-                        write_depth(ds / f"gt/{sid}.tif", gt, fsync=False)
-                    rec = SampleRecord(
-                        id=sid,
-                        split=split,
-                        image=f"images/s{seed}/{sid}.png",
-                        partial_depth=f"partial/{sid}.tif",
-                        gt=f"gt/{sid}.tif" if split == "test" else None,
-                        prev_image=paths["prev"],
-                        next_image=paths["next"],
-                        intrinsics=intr,
-                        source=SourceRecord(
-                            kind="lead", capture=f"synthetic-{seed}", frame=f"{f:03d}"
-                        ),
-                        resampling=mode,
-                        travel_m=(step, step) if travel else None,
+                    rec = synth_record(
+                        sid,
+                        K,
+                        (height, width),
+                        split,
+                        mode,
+                        (step, step) if travel else None,
+                        f"synthetic-{seed}",
+                        f"{f:03d}",
+                        has_gt=split == "test",
                     )
+                    img, gt = render(scene, K, height, width, z)
+                    for path, dz in ((rec.prev_image, -step), (rec.next_image, step)):
+                        im, _ = render(scene, K, height, width, z + dz)
+                        atomic_write(ds / str(path), encode_png(im), fsync=False)
+                    atomic_write(ds / rec.image, encode_png(img), fsync=False)
+                    write_depth(ds / rec.partial_depth, partial_from_gt(gt, mode), fsync=False)
+                    if rec.gt is not None:
+                        write_depth(ds / rec.gt, gt, fsync=False)
                     writer.append(rec)
                     records.append(rec)
     write_splits(ds, records)

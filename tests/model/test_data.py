@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -21,7 +22,7 @@ from model.data import (
     with_neighbours,
 )
 from model.errors import ModelError
-from tests.model.synthetic import SynthRecord, SynthSample, SynthSource
+from tests.model.synthetic import SynthSource, synth_record
 
 
 def test_resize_sparse_depth_keeps_the_nearest_measurement_and_never_blends():
@@ -63,7 +64,7 @@ def test_dataset_items_and_collate():
     assert isinstance(moved, Batch) and torch.equal(moved.partial, batch.partial)
     # the synthetic camera steps 0.6 m a frame, and its records say so
     assert torch.allclose(batch.travel, torch.full((2, 2), 0.6))
-    d = record_travel(SynthRecord("x", travel_m=(0.5, None)))
+    d = record_travel(synth_record("x", travel=(0.5, None)))
     assert d[0] == 0.5 and math.isnan(d[1])
     assert all(math.isnan(v) for v in record_travel(SimpleNamespace(id="y")))  # no such field
 
@@ -84,7 +85,7 @@ def test_flip_mirrors_images_depth_and_principal_point():
 
 def test_training_needs_neighbours():
     s = SynthSource([0], frames=1).sample(0)
-    lone = SynthSample(s.image, s.partial_depth, s.gt, None, None, s.K, SynthRecord("lone"))
+    lone = replace(s, prev_image=None, next_image=None, record=synth_record("lone"))
 
     class One:
         def __len__(self):
