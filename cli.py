@@ -11,6 +11,10 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rig.errors import LeadError
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
@@ -720,14 +724,13 @@ def _print_simulate_summary(result) -> None:
 # --- lead-train / lead-eval (model/) ---------------------------------------------------------
 
 
-def _load_config_file(path, error: type[Exception] | None = None) -> dict:
+def _load_config_file(path, error: type[LeadError] | None = None) -> dict:
     """A YAML (or JSON) file of settings as a mapping ({} when empty); `error` (default
     ModelError) is raised with a one-line message when it is not valid YAML or not a mapping."""
+    from model.errors import ModelError
     from rig.settings import read_mapping
 
-    if error is None:
-        from model.errors import ModelError as error
-    return read_mapping(path, error)
+    return read_mapping(path, ModelError if error is None else error)
 
 
 def train_main(argv: Sequence[str] | None = None) -> int:
@@ -770,7 +773,7 @@ def _train(args: argparse.Namespace) -> int:
 
     import yaml
 
-    from model.config import TrainConfig, train_config
+    from model.config import train_config
     from model.errors import ModelError
 
     overrides = _load_config_file(args.config) if args.config else None
@@ -782,7 +785,9 @@ def _train(args: argparse.Namespace) -> int:
         and run_cfg is not None
         and run_cfg.exists()
     ):
-        cfg = TrainConfig.model_validate(_json.loads(run_cfg.read_text()))  # the run's own config
+        from model.checkpoints import stored_config
+
+        cfg = stored_config(_json.loads(run_cfg.read_text()), str(run_cfg))  # the run's own config
     else:
         cfg = train_config(args.preset, overrides)
     if args.dump_config:
@@ -794,9 +799,10 @@ def _train(args: argparse.Namespace) -> int:
     from model.train import train
 
     source = open_split(args.dataset, cfg.data.split)
-    if cfg.loss.w_travel > 0 and not any(r.travel_m for r in source.records):
+    w_travel = cfg.extensions.loss.w_travel
+    if w_travel > 0 and not any(r.travel_m for r in source.records):
         print(
-            f"lead-train: note: loss.w_travel is {cfg.loss.w_travel:g} but no {cfg.data.split} "
+            f"lead-train: note: extensions.loss.w_travel is {w_travel:g} but no {cfg.data.split} "
             "sample records travel_m (no GNSS log in the captures?): the term adds nothing",
             file=sys.stderr,
         )
@@ -862,8 +868,8 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
         "Evaluate a trained LEAD model on a dataset split: the paper's metrics (AbsRel, SqRel,\n"
         "RMSE, RMSE log, delta < 1.25^k) per region (all valid GT; outside the partial-depth\n"
         "input) and range (<80 m, >80 m, all), the ablation rows STN / STN+PPG / STN+PPG+PDC\n"
-        "(the paper's compositions; with model.keep_measured also the rows '+keep', what\n"
-        "predict returns), the IP-Basic and MonoDepth2-P baselines, the uncertainty's AUSE,\n"
+        "(the paper's compositions; with extensions.model.keep_measured also the rows '+keep',\n"
+        "what predict returns), the IP-Basic and MonoDepth2-P baselines, the uncertainty's AUSE,\n"
         "errors by distance from the input, and paired per-image differences between rows with\n"
         "95 % intervals over stations.",
     )

@@ -14,7 +14,7 @@ Rows (`METHODS`, each with its scale correction "SC", stated in every table):
 With several KITTI resampling modes in the split (the manifest's "resampling"), the full model is
 also scored per mode, as "STN+PPG+PDC [mode]" (Tab. 4).
 The three ablation rows are the paper's test-time compositions, Eq. (1)-(4) as printed. With the
-config's `model.keep_measured` (not in the paper) two more rows, "STN+PPG+keep" and
+config's `extensions.model.keep_measured` (not in the paper) two more rows, "STN+PPG+keep" and
 "STN+PPG+PDC+keep", score what `model.inference.predict` returns for such a model: every stage
 keeps the measured depth and the output keeps the LiDAR's returns at the ground truth's size
 (`keep_returns`). Keeping the returns makes Eq. (4)'s pull towards the partial depth moot, the
@@ -31,6 +31,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypedDict
 
 import cv2
 import numpy as np
@@ -52,8 +53,8 @@ METHODS: dict[str, tuple[str, str]] = {
     "Teacher-M": ("teacher", "M"),
     "Teacher-F": ("teacher", "F"),
 }
-# The rows of a model that keeps the measured depth (`model.keep_measured`): name -> (prediction
-# source, scale mode); sources "mean_keep" and "pdc_keep" are the compositions with every stage
+# The rows of a model that keeps the measured depth (`extensions.model.keep_measured`): name ->
+# (prediction source, scale mode); sources "mean_keep" and "pdc_keep" are the compositions with every stage
 # keeping the returns and the output keeping them at the ground truth's size.
 KEPT: dict[str, tuple[str, str]] = {
     "STN+PPG+keep": ("mean_keep", "P"),
@@ -130,7 +131,7 @@ def evaluate(
     # torch.manual_seed reseeds every CUDA device, so all of them are forked and restored.
     rng_devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
 
-    kept = model.config.model.keep_measured
+    kept = model.config.extensions.model.keep_measured
     methods = {}  # the kept rows right after the full model's
     for name, row in METHODS.items():
         methods[name] = row
@@ -173,7 +174,8 @@ def evaluate(
             if u is not None
         }
         for k in ("mean_keep", "pdc_keep") if kept else ():  # the returns at the GT's size
-            up[k], unc[k] = keep_returns(up[k], unc[k], partial)
+            up[k], kept_unc = keep_returns(up[k], unc[k], partial)
+            unc[k] = unc[k] if kept_unc is None else kept_unc
         up["ip_basic"] = ip_basic_extend(partial)
         teacher_keep.append((i, outs["teacher"][0][0, 0].float().cpu().numpy()))
         m_factors.append(M.scale_factor("M", up["teacher"], gt, partial, **_gt_range(cfg)))
@@ -210,8 +212,8 @@ def evaluate(
                     M.valid_gt(gt, **_gt_range(cfg)),
                 )
             )
-        src = s.record.source
-        groups.append(f"{src.capture}/{src.station or ''}")
+        origin = s.record.source
+        groups.append(f"{origin.capture}/{origin.station or ''}")
         scored += 1
         if progress is not None:
             progress(i + 1, n)
@@ -220,7 +222,7 @@ def evaluate(
     fixed = M.fixed_scale(m_factors)
     for i, t in teacher_keep:
         s = source.sample(i)
-        gt = np.nan_to_num(s.gt.astype(np.float32))
+        gt = np.nan_to_num(np.asarray(s.gt, dtype=np.float32))  # scored above: not None
         partial = s.partial_depth.astype(np.float32)
         if partial.shape != gt.shape:
             partial = resize_sparse_depth(partial, *gt.shape)
@@ -234,7 +236,7 @@ def evaluate(
     if len(modes) > 1:
         for k in modes:
             table[f"{FULL} [{k}]"] = M.aggregate(by_mode[k])
-    spars = {}
+    spars: dict[str, dict[str, dict[str, Any]]] = {}
     for name in uncertain:
         spars[name] = {}
         for region in M.REGIONS:
@@ -277,7 +279,12 @@ def evaluate(
     )
 
 
-def _gt_range(cfg: EvalConfig) -> dict[str, float | None]:
+class _GtRange(TypedDict):
+    min_depth: float
+    max_gt_depth: float | None
+
+
+def _gt_range(cfg: EvalConfig) -> _GtRange:
     return {"min_depth": cfg.min_depth, "max_gt_depth": cfg.max_gt_depth}
 
 
@@ -411,8 +418,9 @@ def to_markdown(result: EvalResult, title: str = "LEAD evaluation") -> str:
     if FULL_KEPT in result.table:
         lines.append(
             "STN, STN+PPG and STN+PPG+PDC are the paper's compositions; the rows '+keep' keep "
-            "the LiDAR's returns at every stage and in the output (`model.keep_measured`, not "
-            "in the paper): what `predict` returns for this model."
+            "the LiDAR's returns at every stage and in the output "
+            "(`extensions.model.keep_measured`, not in the paper): what `predict` returns for "
+            "this model."
         )
     for region in M.REGIONS:
         lines += ["", f"## Region: {REGION_TITLES[region]}", ""]

@@ -19,14 +19,15 @@ import cv2
 import numpy as np
 import torch
 
+from model.checkpoints import load_state, stored_config
 from model.config import TrainConfig
 from model.data import resize_image, resize_sparse_depth
+from model.distributed import use_cuda
 from model.errors import ModelError
+from model.networks import LeadModels
 from model.pose import PoseNet
 from model.ppg import COMPOSITIONS, propagate
 from model.stn import DepthNet
-from model.train import LeadModels, load_state
-from rig.settings import validate
 
 
 @dataclass(frozen=True)
@@ -52,20 +53,16 @@ class Prediction:
 
 
 def pick_device(pref: str) -> torch.device:
-    if pref == "cuda" and not torch.cuda.is_available():
-        raise ModelError("device 'cuda' was asked for but torch sees no CUDA device")
-    return torch.device(
-        "cuda" if pref == "cuda" or (pref == "auto" and torch.cuda.is_available()) else "cpu"
-    )
+    """ "auto", "cpu" or "cuda" -> the device (`model.distributed.use_cuda`)."""
+    return torch.device("cuda" if use_cuda(pref) else "cpu")
 
 
 def load_checkpoint(path: Path | str, device: str = "cpu") -> LoadedModel:
-    """Load `model.pt` (or a training checkpoint `step_*.pt`) with weights_only=True."""
+    """Load `model.pt` (or a training checkpoint `step_*.pt`) with weights_only=True; a config
+    stored by an earlier version is migrated (`model.config.migrate_stored_config`)."""
     dev = pick_device(device)
     state = load_state(Path(path), dev)
-    cfg = validate(
-        TrainConfig, state["config"], f"{path}: the stored config is not valid", ModelError
-    )
+    cfg = stored_config(state["config"], f"{path}: the stored config is not valid")
     models = LeadModels(cfg)
     weights = state["models"]
     if state.get("kind") == "training":  # a full LeadModels state dict
@@ -125,12 +122,12 @@ def predict_network(
 ) -> dict[str, tuple[torch.Tensor, torch.Tensor | None]]:
     """Network-size inference for a batch: {"teacher": (depth, None), composition: (depth,
     uncertainty)} with (B, 1, h, w) tensors. keep: whether each generator stage keeps the
-    measured depth (`model.ppg.keep_measured`); None takes the config's `model.keep_measured`,
-    False is the paper's propagation."""
+    measured depth (`model.ppg.keep_measured`); None takes the config's
+    `extensions.model.keep_measured`, False is the paper's propagation."""
     for c in compositions:
         if c not in COMPOSITIONS:
             raise ModelError(f"composition must be one of {COMPOSITIONS}, got {c!r}")
-    m = model.config.model
+    m, ext = model.config.model, model.config.extensions.model
     teacher = model.teacher(rgb, partial)[0]
     out: dict[str, tuple[torch.Tensor, torch.Tensor | None]] = {"teacher": (teacher, None)}
     for c in compositions:
@@ -143,9 +140,8 @@ def predict_network(
             n_samples=m.n_samples,
             lam=m.pdc_lambda,
             composition=c,
-            mix_support=m.mix_support,
-            keep=m.keep_measured if keep is None else keep,
-            return_mask=m.generator_return_mask,
+            keep=ext.keep_measured if keep is None else keep,
+            return_mask=ext.generator_return_mask,
         )
         out[c] = (p.depth, p.uncertainty)
     return out
@@ -154,7 +150,7 @@ def predict_network(
 def keep_returns(
     depth: np.ndarray, uncertainty: np.ndarray | None, partial: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """`ModelConfig.keep_measured` at the output's resolution. depth, uncertainty, partial:
+    """`extensions.model.keep_measured` at the output's resolution. depth, uncertainty, partial:
     (H, W) metres on one grid (partial: 0 or NaN = no return) -> the depth with the LiDAR's
     returns put back, and the uncertainty 0 there.
 
@@ -179,7 +175,7 @@ def predict(
 ) -> Prediction:
     """image: (H, W, 3) uint8 RGB; partial_depth: (H, W) metres, 0 = none; K: (3, 3) pixels.
     composition: "pdc" (the full model, STN+PPG+PDC), "mean" (STN+PPG) or "stn". With the
-    config's `model.keep_measured` the returns are kept at the image's size (`keep_returns`)."""
+    config's `extensions.model.keep_measured` the returns are kept at the image's size (`keep_returns`)."""
     _check_inputs(image, partial_depth, K)
     rgb, part = to_network(model, image, partial_depth)
     out = predict_network(model, rgb, part, (composition,))
@@ -187,7 +183,7 @@ def predict(
     depth, unc = out[composition]
     depth_np = _back(depth, size).astype(np.float32)
     unc_np = None if unc is None else _back(unc, size).astype(np.float32)
-    if model.config.model.keep_measured:
+    if model.config.extensions.model.keep_measured:
         depth_np, unc_np = keep_returns(depth_np, unc_np, partial_depth)
     return Prediction(
         depth=depth_np,

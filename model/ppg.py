@@ -1,6 +1,7 @@
 """PPG, the propagative probabilistic generator (paper §3.3): stage crops, the median-ratio
-mixing of Eq. (1), the per-stage discriminators and their training augmentation, and the
-multi-stage propagation used at test time.
+mixing of Eq. (1), the per-stage discriminators and their training augmentation, one stage of
+the propagation (`stage_input`, `generate`, `compose`: what training, test-time propagation and
+the benchmark's per-stage breakdown all run) and the multi-stage propagation used at test time.
 
 Crop boxes are (B, 4) int64 tensors [y0, x0, h, w] in full-image pixels; within one stage every
 sample of a batch has the same (h, w), so crops stack into one tensor.
@@ -9,13 +10,11 @@ sample of a batch has the same (h, w), so crops stack into one tensor.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import get_args
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from model.config import MixSupport
 from model.pdc import pdc_select, uncertainty
 from model.stagenorm import set_stage
 from model.stn import DepthNet, encode_depth, normalise_rgb
@@ -113,14 +112,8 @@ def offsets(boxes: torch.Tensor, dtype=torch.float32, device=None) -> torch.Tens
     return boxes[:, [1, 0]].to(dtype=dtype, device=device)
 
 
-MIX_SUPPORTS = get_args(MixSupport)
-
-
 def median_ratio_mix(
-    previous: torch.Tensor,
-    blur: torch.Tensor,
-    support: str = "overlap",
-    measured: torch.Tensor | None = None,
+    previous: torch.Tensor, blur: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Paper Eq. (1):
 
@@ -131,30 +124,15 @@ def median_ratio_mix(
     cropped to this stage; both (B, 1, h, w) metres. Returns (D_i^s, D_i^m).
 
     "median(X > 0)" is the median of X's positive values. The teacher's depth is positive
-    everywhere, so read literally ("crop") its median runs over the whole stage crop while the
+    everywhere, so read literally its median would run over the whole stage crop while the
     numerator's runs over the previous crop: a ratio of medians of different regions, not a
-    scale. The default ("overlap") takes the teacher's median over the pixels where D_{i-1} > 0,
-    exactly as the paper's pseudo-depth scale does (Eq. s = median(D_part > 0) /
-    median(D_t sgn(D_part))), and is the reading under which a teacher with the right relative
-    depth is rescaled exactly. If D_{i-1} has no positive pixel the ratio is 1.
-
-    "measured" (not the paper's) takes both medians over the measured pixels of this stage's
-    crop, `measured` ((B, 1, h, w) metres, 0 = none): every stage then scales the teacher by
-    the partial depth's own factor (`teacher_scale`), so a generator's bias in D_{i-1} is not
-    carried into the next stage's ring. At stage 1 (D_0 is the partial depth) it equals
-    "overlap"; without a measured pixel the ratio is 1.
+    scale. We take the teacher's median over the pixels where D_{i-1} > 0, exactly as the
+    paper's pseudo-depth scale does (Eq. s = median(D_part > 0) / median(D_t sgn(D_part))): the
+    reading under which a teacher with the right relative depth is rescaled exactly. If D_{i-1}
+    has no positive pixel the ratio is 1.
     """
-    if support not in MIX_SUPPORTS:
-        raise ValueError(f"median support must be one of {MIX_SUPPORTS}, got {support!r}")
     prev_on = previous > 0
-    if support == "measured":
-        if measured is None:
-            raise ValueError("median support 'measured' needs the measured depth of the crop")
-        on = measured > 0
-        num, den = masked_median(measured, on), masked_median(blur, on)
-    else:
-        num = masked_median(previous, prev_on)
-        den = masked_median(blur, prev_on if support == "overlap" else blur > 0)
+    num, den = masked_median(previous, prev_on), masked_median(blur, prev_on)
     ratio = torch.where(torch.isfinite(num / den), num / den, torch.ones_like(num))
     scaled = ratio.view(-1, 1, 1, 1) * blur
     sgn = prev_on.to(blur.dtype)
@@ -172,21 +150,15 @@ def teacher_scale(teacher_depth: torch.Tensor, partial: torch.Tensor) -> torch.T
 
 def keep_measured(depth: torch.Tensor, partial: torch.Tensor) -> torch.Tensor:
     """depth, partial: (B, 1, h, w) metres, 0 = no measurement -> depth with the measured
-    pixels replaced by their measurement.
+    pixels replaced by their measurement (`extensions.model.keep_measured`; not in the paper,
+    whose Eq. (4) only pulls each stage's choice towards the partial depth).
 
-    Not in the paper, whose Eq. (4) only pulls each stage's choice towards the partial depth.
-    The generator cannot copy its input: on the simulated benchmark's held-out streets (`cpu`
-    preset) its stage-1 output differs from the measured depth it is given by more than 38 %
-    (|log ratio| > 0.32) at a tenth of the measured pixels, the far returns down the street
-    that carry most of the RMSE, and no loss on those pixels taught it better; nor did making it
-    predict a log-depth correction to D_i^m instead of a depth (seed 0, the preset's 400
-    generator steps, zeroed, small and default output heads: its rows stayed within 0.05 m RMSE
-    of Eq. (1) alone; untried at the `paper` preset's length). A LiDAR extender
-    has no reason to replace a return by a guess; keeping the returns at every stage also hands
-    the next stage exact depth to propagate from. It applies to both generator compositions
-    (the sample mean and Eq. 4), so the ablation compares them on equal terms; with it, Eq. 4's
-    pull towards the partial depth is moot and what it adds over the mean is only its pull
-    towards the previous stage.
+    The generator does not learn to copy the measured depth it is given, and a LiDAR extender has
+    no reason to replace a return by a guess; keeping the returns at every stage also hands the
+    next stage exact depth to propagate from. It applies to both generator compositions (the
+    sample mean and Eq. 4), so the ablation compares them on equal terms; with it, Eq. 4's pull
+    towards the partial depth is moot and what it adds over the mean is only its pull towards
+    the previous stage.
     """
     return torch.where(partial > 0, partial, depth)
 
@@ -240,18 +212,55 @@ def discriminator_augment(
 
 
 @dataclass(frozen=True)
-class Propagation:
-    """The result of the multi-stage propagation for a batch.
+class StageInput:
+    """What stage i (1..n) of the propagation works on (paper §3.3): crops of its box, each
+    (B, C, h_i, w_i). rgb: in [0, 1]; partial: the partial depth, metres, 0 = none; blur: D_i^b,
+    the teacher's depth; previous: D_{i-1} padded into the box (0 = undefined); scaled, mixed:
+    D_i^s and D_i^m of Eq. (1). box: (B, 4) [y0, x0, h, w] in full-image pixels."""
 
-    depth: (B, 1, H, W) metres, the last stage's depth (the whole image);
-    uncertainty: (B, 1, H, W) metres, the last stage's samples' std, or None without samples;
-    stages: per stage i = 1..n the (B, 1, h_i, w_i) refined depth D_i; boxes: the n + 1 boxes.
-    """
+    index: int
+    box: torch.Tensor
+    rgb: torch.Tensor
+    partial: torch.Tensor
+    blur: torch.Tensor
+    previous: torch.Tensor
+    scaled: torch.Tensor
+    mixed: torch.Tensor
 
-    depth: torch.Tensor
-    uncertainty: torch.Tensor | None
-    stages: list[torch.Tensor]
-    boxes: list[torch.Tensor]
+
+def stage_input(
+    index: int,
+    boxes: list[torch.Tensor],
+    previous: torch.Tensor,
+    rgb: torch.Tensor,
+    partial: torch.Tensor,
+    teacher_depth: torch.Tensor,
+) -> StageInput:
+    """Stage `index`'s input: D_{i-1} (`previous`, the (B, 1, h, w) crop at boxes[index - 1])
+    padded into boxes[index] and mixed by Eq. (1) with the crop of the teacher's depth.
+    rgb (B, 3, H, W), partial and teacher_depth (B, 1, H, W): full images."""
+    box = boxes[index]
+    padded = pad_into(previous, boxes[index - 1], box)
+    blur = crop(teacher_depth, box)
+    scaled, mixed = median_ratio_mix(padded, blur)
+    return StageInput(index, box, crop(rgb, box), crop(partial, box), blur, padded, scaled, mixed)
+
+
+def generate(
+    generator: DepthNet, stage: StageInput, n_samples: int, return_mask: bool = False
+) -> torch.Tensor:
+    """The generator on a stage's (RGB crop, D_i^m), `n_samples` dropout samples in one batched
+    call -> (N, B, 1, h, w) metres. The generator normalises with the stage's own BatchNorm
+    statistics (`model.stagenorm`; a no-op without them); with `return_mask` it is also given the
+    stage's returns (`extensions.model.generator_return_mask`)."""
+    set_stage(generator, stage.index - 1)
+    rgb, mixed = stage.rgb, stage.mixed
+    returns = stage.partial if return_mask else None
+    if n_samples > 1:
+        rgb, mixed = rgb.repeat(n_samples, 1, 1, 1), mixed.repeat(n_samples, 1, 1, 1)
+        returns = None if returns is None else returns.repeat(n_samples, 1, 1, 1)
+    out = generator(rgb, mixed, returns)[0]
+    return out.view(n_samples, stage.rgb.shape[0], *out.shape[1:])
 
 
 # The three test-time compositions, one per ablation row of the paper (Tab. 5):
@@ -259,6 +268,33 @@ class Propagation:
 # "mean": the generator's N dropout samples averaged (STN+PPG, "adds the distribution
 #   generation"); "pdc": the samples composed per pixel by Eq. (4) (STN+PPG+PDC).
 COMPOSITIONS = ("stn", "mean", "pdc")
+
+
+def compose(samples: torch.Tensor, stage: StageInput, composition: str, lam: float) -> torch.Tensor:
+    """A generator composition's D_i from the stage's samples (N, B, 1, h, w): their mean, or
+    Eq. (4)'s per-pixel choice ("pdc") -> (B, 1, h, w) metres."""
+    if composition == "mean":
+        return samples.mean(dim=0)
+    return pdc_select(samples, stage.previous, stage.partial, lam)
+
+
+@dataclass(frozen=True)
+class Propagation:
+    """The result of the multi-stage propagation for a batch.
+
+    depth: (B, 1, H, W) metres, the last stage's depth (the whole image);
+    uncertainty: (B, 1, H, W) metres, the last stage's samples' std, or None without samples;
+    stages: per stage i = 1..n the (B, 1, h_i, w_i) refined depth D_i; boxes: the n + 1 boxes;
+    inputs: per stage its `StageInput`; composed: per stage the composition before
+    `keep_measured` (D_i itself without `keep`).
+    """
+
+    depth: torch.Tensor
+    uncertainty: torch.Tensor | None
+    stages: list[torch.Tensor]
+    boxes: list[torch.Tensor]
+    inputs: list[StageInput]
+    composed: list[torch.Tensor]
 
 
 @torch.no_grad()
@@ -271,18 +307,17 @@ def propagate(
     n_samples: int = 5,
     lam: float = 1.0,
     composition: str = "pdc",
-    mix_support: str = "overlap",
     keep: bool = False,
     return_mask: bool = False,
 ) -> Propagation:
     """Propagate the partial depth over the image (paper §3.3-3.4).
 
     rgb: (B, 3, H, W) in [0, 1]; partial: (B, 1, H, W) metres, 0 = none; teacher_depth: the
-    teacher's (B, 1, H, W) full-resolution depth (D_blur). Stage i crops D_i^b from the teacher,
-    mixes it with D_{i-1} by Eq. (1), samples the generator n_samples times on (RGB crop, D_i^m)
-    and composes the samples into D_i; D_0 is the partial depth in box 0. With `keep`, each
-    generator stage's D_i keeps the measured depth (`keep_measured`). With `return_mask` the
-    generator is also given the stage's returns (`model.generator_return_mask`).
+    teacher's (B, 1, H, W) full-resolution depth (D_blur). D_0 is the partial depth in box 0;
+    stage i mixes D_{i-1} with the teacher's crop by Eq. (1) (`stage_input`), samples the
+    generator n_samples times on (RGB crop, D_i^m) (`generate`) and composes the samples into
+    D_i (`compose`). With `keep`, each generator stage's D_i keeps the measured depth
+    (`keep_measured`); `return_mask` as in `generate`.
     """
     if composition not in COMPOSITIONS:
         raise ValueError(f"composition must be one of {COMPOSITIONS}, got {composition!r}")
@@ -290,29 +325,18 @@ def propagate(
         raise ValueError(f"composition {composition!r} needs a generator")
     boxes = stage_boxes(partial > 0, n_stages)
     prev = crop(partial, boxes[0])
-    stages, unc = [], None
+    stages, inputs, composed, unc = [], [], [], None
     for i in range(1, n_stages + 1):
-        prev_pad = pad_into(prev, boxes[i - 1], boxes[i])
-        part_i = crop(partial, boxes[i])
-        _, mixed = median_ratio_mix(prev_pad, crop(teacher_depth, boxes[i]), mix_support, part_i)
-        if composition == "stn":
-            prev = mixed
+        stage = stage_input(i, boxes, prev, rgb, partial, teacher_depth)
+        if generator is None or composition == "stn":
+            prev = stage.mixed
         else:
-            rgb_i = crop(rgb, boxes[i])
-            b = rgb_i.shape[0]
-            # One batched call draws n_samples independent dropout masks per image.
-            set_stage(generator, i - 1)  # model.stagenorm; a no-op without it
-            returns = part_i.repeat(n_samples, 1, 1, 1) if return_mask else None
-            out = generator(
-                rgb_i.repeat(n_samples, 1, 1, 1), mixed.repeat(n_samples, 1, 1, 1), returns
-            )[0]
-            samples = out.view(n_samples, b, *out.shape[1:])
+            samples = generate(generator, stage, n_samples, return_mask)
             unc = uncertainty(samples)
-            if composition == "mean":
-                prev = samples.mean(dim=0)
-            else:
-                prev = pdc_select(samples, prev_pad, part_i, lam)
-            if keep:
-                prev = keep_measured(prev, part_i)
+            prev = compose(samples, stage, composition, lam)
+        inputs.append(stage)
+        composed.append(prev)
+        if keep and composition != "stn":
+            prev = keep_measured(prev, stage.partial)
         stages.append(prev)
-    return Propagation(depth=prev, uncertainty=unc, stages=stages, boxes=boxes)
+    return Propagation(prev, unc, stages, boxes, inputs, composed)

@@ -1,25 +1,24 @@
-"""Per-stage BatchNorm statistics for the PPG generator, which one network runs at every stage.
+"""Per-stage BatchNorm statistics for the PPG generator, which one network runs at every stage
+(`extensions.model.stage_norm`).
 
 In training each of the generator's stage forwards normalises with its own batch's statistics,
 and a stage crop of the whole image holds other depths and textures than the footprint-sized crop
-of stage 1. nn.BatchNorm2d keeps one running mean and variance, an average over all five
-stages' calls, so at test time every stage is normalised with statistics that are not its own.
-On the simulated benchmark (`cpu` preset, a seed-1 run, held-out streets) the generator's
-output at the LiDAR returns it is given drifted with the stage's crop size under the shared
-statistics, 1.02 / 1.00 / 0.99 / 0.96 / 0.94 of the returns from stage 1 to 5, and with the
-same weights and per-stage statistics it stays at 0.99-1.00 (0.988 to 0.998) at every stage
-(`bench/bench_stages.py`, before and after `bench/bench_stage_norm.py`). The drift set the
-paper's composition's P scale factor (1.06, against STN's 1.02), which carried it to every
-pixel outside the footprint (README). `StageBatchNorm2d` keeps one set of running statistics
-per stage; the stage each forward belongs to is set with `set_stage`. Training, which
-normalises with batch statistics, is unchanged.
+of stage 1. nn.BatchNorm2d keeps one running mean and variance, an average over all the stages'
+calls, so at test time every stage would be normalised with statistics that are not its own,
+and the generator's output at the returns it is given drifts with the stage's crop size.
+`StageBatchNorm2d` keeps one set of running statistics per stage; the stage each forward belongs
+to is set with `set_stage`. Training, which normalises with batch statistics, is unchanged.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from model.errors import ModelError
 
 
 class StageBatchNorm2d(nn.BatchNorm2d):
@@ -27,9 +26,15 @@ class StageBatchNorm2d(nn.BatchNorm2d):
     stage_batches (n_stages,) batches seen. With `stage` None it is a plain nn.BatchNorm2d; with
     a stage it normalises with that stage's batch statistics in training (updating its running
     ones with `momentum`, or their cumulative average with momentum None) and with that stage's
-    running statistics in eval mode."""
+    running statistics in eval mode. It needs `track_running_stats` (the default)."""
 
-    def __init__(self, num_features: int, n_stages: int, **kwargs) -> None:
+    stage_mean: torch.Tensor
+    stage_var: torch.Tensor
+    stage_batches: torch.Tensor
+    running_mean: torch.Tensor
+    running_var: torch.Tensor
+
+    def __init__(self, num_features: int, n_stages: int, **kwargs: Any) -> None:
         super().__init__(num_features, **kwargs)
         self.register_buffer("stage_mean", torch.zeros(n_stages, num_features))
         self.register_buffer("stage_var", torch.ones(n_stages, num_features))
@@ -60,6 +65,8 @@ def stage_norm(module: nn.Module, n_stages: int) -> nn.Module:
     stages' statistics are gathered). In place; returns `module`."""
     for name, child in list(module.named_children()):
         if isinstance(child, nn.BatchNorm2d) and not isinstance(child, StageBatchNorm2d):
+            if child.running_mean is None:
+                raise ModelError(f"{name}: per-stage statistics need tracked running statistics")
             new = StageBatchNorm2d(
                 child.num_features,
                 n_stages,
@@ -96,13 +103,3 @@ def set_stage(module: nn.Module, stage: int | None) -> None:
     for m in module.modules():
         if isinstance(m, StageBatchNorm2d):
             m.stage = stage
-
-
-def restart_stage_averages(module: nn.Module) -> None:
-    """Zero every stage's batch count and set momentum None, so the next training-mode forwards
-    of each stage replace its running statistics by their cumulative average
-    (`model.train.calibrate_stage_norm`)."""
-    for m in module.modules():
-        if isinstance(m, StageBatchNorm2d):
-            m.stage_batches.zero_()
-            m.momentum = None

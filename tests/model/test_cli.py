@@ -56,7 +56,7 @@ def test_train_from_a_missing_teacher_is_a_one_line_error(ds, tmp_path, capsys):
 def test_train_from_a_teacher_of_an_unknown_config_is_one_line(ds, tmp_path, capsys):
     import torch
 
-    from model.train import CHECKPOINT_FORMAT
+    from model.checkpoints import CHECKPOINT_FORMAT
 
     old = tmp_path / "old.pt"
     cfg = {"model": {"no_such_key": 1.0}}
@@ -71,7 +71,7 @@ def test_train_from_a_teacher_of_an_unknown_config_is_one_line(ds, tmp_path, cap
 def test_a_travel_loss_on_a_dataset_without_travel_is_noted(tmp_path, capsys):
     ds = write_dataset(tmp_path / "ds", [0], [], frames=2, travel=False)
     over = yaml.safe_load(_micro_yaml(tmp_path / "micro.yaml", 1, 0).read_text())
-    over["loss"] = {"w_travel": 0.1}
+    over["extensions"] = {"loss": {"w_travel": 0.1}}
     (tmp_path / "travel.yaml").write_text(yaml.safe_dump(over))
     argv = [str(ds), "--out", str(tmp_path / "run"), "--config", str(tmp_path / "travel.yaml")]
     assert cli.train_main(argv) == 0

@@ -1,4 +1,5 @@
-"""Per-stage BatchNorm statistics of the generator (model.stagenorm, `model.stage_norm`)."""
+"""Per-stage BatchNorm statistics of the generator (model.stagenorm,
+`extensions.model.stage_norm`)."""
 
 from __future__ import annotations
 
@@ -6,19 +7,11 @@ import pytest
 import torch
 from torch import nn
 
-from model.errors import ModelError
+from model.networks import LeadModels
+from model.objectives import generator_losses
 from model.ppg import propagate
-from model.stagenorm import (
-    StageBatchNorm2d,
-    copy_running_to_stages,
-    restart_stage_averages,
-    set_stage,
-    stage_norm,
-)
-from model.train import LeadModels, calibrate_stage_norm, generator_losses, start_generator
-from tests.model.helpers import micro_config
-from tests.model.synthetic import SynthSource
-from tests.model.test_train import _batch
+from model.stagenorm import StageBatchNorm2d, copy_running_to_stages, set_stage, stage_norm
+from tests.model.helpers import micro_config, one_batch
 
 
 def _bn_net(seed: int = 0) -> nn.Sequential:
@@ -80,9 +73,9 @@ def test_eval_normalises_each_stage_with_its_own_statistics():
     assert torch.allclose(bn(x).flatten(), bn.weight / (1 + bn.eps) ** 0.5 + bn.bias)
 
 
-def test_restarted_averages_are_the_cumulative_mean_of_the_batches():
-    bn = StageBatchNorm2d(1, 2).train()
-    restart_stage_averages(bn)
+def test_without_momentum_a_stage_keeps_the_cumulative_mean_of_its_batches():
+    # momentum None: nn.BatchNorm2d's cumulative average, per stage.
+    bn = StageBatchNorm2d(1, 2, momentum=None).train()
     bn.stage = 0
     batches = [
         torch.full((2, 1, 2, 2), v) + torch.tensor([0.0, 1.0]).view(2, 1, 1, 1) for v in (1, 5)
@@ -95,31 +88,11 @@ def test_restarted_averages_are_the_cumulative_mean_of_the_batches():
     assert bn.stage_batches.tolist() == [2, 0]
 
 
-def test_the_generator_starts_with_the_teachers_statistics_at_every_stage():
-    torch.manual_seed(0)
-    cfg = micro_config(model={"stage_norm": True})
-    models = LeadModels(cfg)
-    with torch.no_grad():
-        for m in models.teacher.modules():
-            if isinstance(m, nn.BatchNorm2d):
-                m.running_mean.uniform_(-1, 1)
-    start_generator(models)
-    pairs = [
-        (g, t)
-        for g, t in zip(models.generator.modules(), models.teacher.modules())
-        if isinstance(g, StageBatchNorm2d)
-    ]
-    assert pairs
-    for g, t in pairs:
-        assert torch.equal(g.running_mean, t.running_mean)
-        assert torch.equal(g.stage_mean, t.running_mean.expand_as(g.stage_mean))
-
-
 def test_generator_losses_and_propagate_run_each_stage_at_its_own_statistics(monkeypatch):
     torch.manual_seed(0)
-    cfg = micro_config(model={"stage_norm": True})
+    cfg = micro_config(extensions={"model": {"stage_norm": True}})
     n = cfg.model.n_stages
-    models, batch = LeadModels(cfg), _batch(cfg)
+    models, batch = LeadModels(cfg), one_batch(cfg)
     models.teacher.eval()
     models.pose.eval()
     models.generator.train()
@@ -145,35 +118,6 @@ def test_generator_losses_and_propagate_run_each_stage_at_its_own_statistics(mon
     assert out.depth.shape == a.depth.shape and not torch.allclose(out.depth, a.depth)
 
 
-def test_calibration_gathers_every_stage_and_keeps_the_weights():
-    torch.manual_seed(0)
-    cfg = micro_config(model={"stage_norm": True})
-    models = LeadModels(cfg)
-    start_generator(models)
-    weights = {k: v.clone() for k, v in models.generator.named_parameters()}
-    calls = []
-    calibrate_stage_norm(
-        models, SynthSource([0], frames=3), cfg, 2, callback=lambda d, t: calls.append((d, t))
-    )
-    assert calls == [(1, 2), (2, 2)]
-    norms = [m for m in models.generator.modules() if isinstance(m, StageBatchNorm2d)]
-    assert all(m.stage_batches.tolist() == [2] * cfg.model.n_stages for m in norms)
-    assert all(m.momentum == 0.1 for m in norms)  # restored after the cumulative averages
-    assert not all(torch.allclose(m.stage_mean[0], m.running_mean) for m in norms)
-    assert not models.generator.training
-    for k, v in models.generator.named_parameters():
-        assert torch.equal(v, weights[k])
-
-
-def test_calibration_needs_the_option_and_a_batch():
-    cfg = micro_config()
-    with pytest.raises(ModelError, match="stage_norm"):
-        calibrate_stage_norm(LeadModels(cfg), SynthSource([0], frames=3), cfg, 1)
-    cfg = micro_config(model={"stage_norm": True})
-    with pytest.raises(ModelError, match="at least 1"):
-        calibrate_stage_norm(LeadModels(cfg), SynthSource([0], frames=3), cfg, 0)
-
-
 def test_copy_running_to_stages_resets_the_counts():
     bn = StageBatchNorm2d(2, 3)
     bn.stage_batches.fill_(4)
@@ -185,12 +129,12 @@ def test_copy_running_to_stages_resets_the_counts():
 
 @pytest.mark.parametrize("flag", [True, False])
 def test_return_mask_hands_each_generator_call_the_returns_of_its_input(monkeypatch, flag):
-    """`model.generator_return_mask`: training passes the crop of the propagation's input (the
+    """`extensions.model.generator_return_mask`: training passes the crop of the propagation's input (the
     partial depth, or its random crop) and `propagate` the stage's crop of the partial depth;
     without the option no mask is passed."""
     torch.manual_seed(0)
-    cfg = micro_config(model={"generator_return_mask": flag})
-    models, batch = LeadModels(cfg), _batch(cfg)
+    cfg = micro_config(extensions={"model": {"generator_return_mask": flag}})
+    models, batch = LeadModels(cfg), one_batch(cfg)
     seen = []
     forward = models.generator.forward
 

@@ -1,19 +1,20 @@
-"""Every equation of the paper's method on small hand-made tensors: Eq. (1) median-ratio mixing,
-the pseudo-depth scale s, Eq. (2) uncertainty, Eq. (3) the discriminator augmentation, Eq. (4)
-PDC, the stage crops, and the STN propagation they make up."""
+"""The PPG equations on small hand-made tensors: Eq. (1) median-ratio mixing, the pseudo-depth
+scale s, Eq. (3) the discriminator augmentation, the stage crops, one stage of the propagation,
+and the propagation they make up."""
 
 from __future__ import annotations
 
 import itertools
-import math
 
 import pytest
 import torch
 
-from model.pdc import pdc_select, uncertainty
 from model.ppg import (
+    Discriminator,
+    compose,
     crop,
     discriminator_augment,
+    generate,
     keep_measured,
     masked_median,
     median_ratio_mix,
@@ -21,6 +22,7 @@ from model.ppg import (
     propagate,
     relative_boxes,
     stage_boxes,
+    stage_input,
     teacher_scale,
 )
 from model.stn import DepthNet
@@ -36,42 +38,14 @@ BLUR = _t([[4, 4, 4, 4], [4, 5, 10, 15], [4, 4, 4, 4]])
 
 def test_eq1_mixing_overlap_median():
     # median(D_{i-1} > 0) = 20; the teacher's median over the same pixels = 10: ratio 2.
-    scaled, mixed = median_ratio_mix(PREV, BLUR, "overlap")
+    scaled, mixed = median_ratio_mix(PREV, BLUR)
     assert torch.equal(scaled, 2 * BLUR)
     assert torch.equal(mixed, _t([[8, 8, 8, 8], [8, 10, 20, 30], [8, 8, 8, 8]]))
-
-
-def test_eq1_mixing_literal_crop_median():
-    # Literal reading: the teacher's median over its whole crop, {4 x 9, 5, 10, 15} -> 4: ratio 5.
-    scaled, mixed = median_ratio_mix(PREV, BLUR, "crop")
-    assert torch.equal(scaled, 5 * BLUR)
-    assert torch.equal(mixed, _t([[20, 20, 20, 20], [20, 10, 20, 30], [20, 20, 20, 20]]))
-
-
-def test_eq1_measured_median_ignores_a_biased_previous_stage():
-    # D_{i-1} (a generator's output) is 10 % low on the measured pixel and elsewhere; the
-    # "measured" support scales the teacher by the return alone: 22 / 11 = 2, not 19.8 / 10.
-    measured = _t([[0, 0, 0, 0], [0, 0, 22, 0], [0, 0, 0, 0]])
-    blur = _t([[4, 4, 4, 4], [4, 5, 11, 15], [4, 4, 4, 4]])
-    scaled, mixed = median_ratio_mix(0.9 * 2 * blur * (PREV > 0), blur, "measured", measured)
-    assert torch.allclose(scaled, 2 * blur)
-    assert torch.allclose(mixed[PREV == 0], 2 * blur[PREV == 0])
-    assert torch.allclose(mixed[PREV > 0], 1.8 * blur[PREV > 0])  # D_{i-1} itself is kept
-    with pytest.raises(ValueError, match="needs the measured depth"):
-        median_ratio_mix(PREV, BLUR, "measured")
-    # Without a return in the crop the ratio is 1.
-    scaled, _ = median_ratio_mix(PREV, BLUR, "measured", torch.zeros_like(BLUR))
-    assert torch.equal(scaled, BLUR)
 
 
 def test_eq1_without_previous_depth_keeps_the_teacher():
     scaled, mixed = median_ratio_mix(torch.zeros_like(BLUR), BLUR)
     assert torch.equal(scaled, BLUR) and torch.equal(mixed, BLUR)
-
-
-def test_eq1_rejects_unknown_support():
-    with pytest.raises(ValueError, match="median support"):
-        median_ratio_mix(PREV, BLUR, "everything")
 
 
 def test_masked_median_averages_the_middle_pair_per_image():
@@ -86,33 +60,6 @@ def test_pseudo_depth_scale_s():
     teacher = _t([[1, 2, 3, 4, 3]])
     assert teacher_scale(teacher, partial).tolist() == [3.0]
     assert teacher_scale(teacher, torch.zeros_like(partial)).tolist() == [1.0]
-
-
-SAMPLES = torch.tensor(
-    [[9.0, 11.0, 11.0, 1.0], [12.0, 12.0, 14.0, 2.0], [10.5, 13.0, 12.5, 6.0]]
-).view(3, 1, 1, 1, 4)
-
-
-def test_eq4_pdc_per_pixel_choice():
-    previous = _t([[10, 10, 0, 0]])
-    partial = _t([[0, 12, 12, 0]])
-    out = pdc_select(SAMPLES, previous, partial, lam=2.0)
-    # px0: |d - 10| -> 1, 2, 0.5 -> 10.5.  px1: |d - 10| + 2|d - 12| -> 3, 2, 5 -> 12.
-    # px2: 2|d - 12| -> 2, 4, 1 -> 12.5.   px3: unconstrained, all tie -> the mean of 1, 2, 6.
-    assert out.flatten().tolist() == [10.5, 12.0, 12.5, 3.0]
-
-
-def test_eq4_lambda_trades_previous_stage_against_partial_depth():
-    previous, partial = _t([[10.0]]), _t([[13.0]])
-    samples = torch.tensor([10.2, 12.9]).view(2, 1, 1, 1, 1)
-    assert float(pdc_select(samples, previous, partial, lam=0.1)) == pytest.approx(10.2)
-    assert float(pdc_select(samples, previous, partial, lam=10.0)) == pytest.approx(12.9)
-
-
-def test_eq2_uncertainty_is_population_std():
-    u = uncertainty(SAMPLES).flatten()
-    assert u[3].item() == pytest.approx(math.sqrt(((1 - 3) ** 2 + (2 - 3) ** 2 + (6 - 3) ** 2) / 3))
-    assert u[0].item() == pytest.approx(float(torch.tensor([9.0, 12.0, 10.5]).std(correction=0)))
 
 
 def test_stage_boxes_grow_linearly_from_partial_box_to_image():
@@ -169,6 +116,12 @@ def test_eq3_discriminator_augmentation_ranges():
         assert 10 <= d.shape[-2] <= 36 and 15 <= d.shape[-1] <= 54
 
 
+@pytest.mark.parametrize("size", [(8, 8), (20, 33), (64, 96)])
+def test_discriminator_any_size(size):
+    disc = Discriminator(width=4)
+    assert disc(torch.rand(2, 3, *size), torch.rand(2, 1, *size) * 50).shape == (2,)
+
+
 def test_stn_propagation_rescales_a_teacher_with_the_right_relative_depth_exactly():
     # A teacher off by a factor 2 everywhere: Eq. (1) at every stage recovers the metric depth.
     truth = 5.0 + torch.rand(1, 1, 64, 96) * 50
@@ -193,36 +146,53 @@ def _new_ring(p, i: int) -> torch.Tensor:
     return ring
 
 
-def test_measured_support_keeps_a_biased_stage_out_of_the_next_ring():
+def test_overlap_median_carries_a_biased_stage_into_the_next_ring():
     # The teacher is a third of the truth and the returns are the truth, so s = 3. A generator
-    # 10 % short: "overlap" carries its bias into stage 2's ring through Eq. (1)'s ratio (0.81
-    # of the truth after stage 2's own 0.9), "measured" scales by the returns (0.9 of it).
+    # 10 % short carries its bias into stage 2's ring through Eq. (1)'s ratio (0.81 of the
+    # truth after stage 2's own 0.9): each stage scales the teacher by its input, not by the
+    # returns.
     truth = 5.0 + torch.rand(1, 1, 64, 96) * 50
     partial = torch.zeros_like(truth)
     partial[..., 24:40:2, 36:60:3] = truth[..., 24:40:2, 36:60:3]
     rgb = torch.rand(1, 3, 64, 96)
-    runs = {
-        sup: propagate(
-            _biased,
-            rgb,
-            partial,
-            truth / 3,
-            n_stages=3,
-            n_samples=2,
-            composition="mean",
-            mix_support=sup,
-        )
-        for sup in ("overlap", "measured")
-    }
-    # Stage 1 mixes with D_0, the partial depth itself: the same for both supports.
-    assert torch.equal(runs["overlap"].stages[0], runs["measured"].stages[0])
-    ring = _new_ring(runs["measured"], 2)
-    want = crop(truth, runs["measured"].boxes[2])[ring]
-    assert torch.allclose(runs["measured"].stages[1][ring], 0.9 * want, rtol=1e-5)
-    assert torch.allclose(runs["overlap"].stages[1][ring], 0.81 * want, rtol=1e-5)
-    # Eq. (1) alone ("stn") rescales a wrong teacher exactly with either support.
-    stn = propagate(None, rgb, partial, truth / 3, composition="stn", mix_support="measured")
+    run = propagate(_biased, rgb, partial, truth / 3, n_stages=3, n_samples=2, composition="mean")
+    ring = _new_ring(run, 2)
+    want = crop(truth, run.boxes[2])[ring]
+    assert torch.allclose(run.stages[1][ring], 0.81 * want, rtol=1e-5)
+    # Eq. (1) alone ("stn") rescales a wrong teacher exactly.
+    stn = propagate(None, rgb, partial, truth / 3, composition="stn")
     assert torch.allclose(stn.depth, truth, rtol=1e-5)
+
+
+def test_a_stage_pads_the_previous_depth_mixes_it_and_samples_the_generator():
+    truth = 5.0 + torch.rand(2, 1, 64, 96) * 50
+    partial = torch.zeros_like(truth)
+    partial[..., 24:40:2, 36:60:3] = truth[..., 24:40:2, 36:60:3]
+    rgb = torch.rand(2, 3, 64, 96)
+    boxes = stage_boxes(partial > 0, 3)
+    stage = stage_input(1, boxes, crop(partial, boxes[0]), rgb, partial, truth / 2)
+    assert stage.index == 1 and torch.equal(stage.box, boxes[1])
+    assert torch.equal(stage.rgb, crop(rgb, boxes[1]))
+    assert torch.equal(stage.partial, crop(partial, boxes[1]))
+    assert torch.equal(stage.previous, pad_into(crop(partial, boxes[0]), boxes[0], boxes[1]))
+    scaled, mixed = median_ratio_mix(stage.previous, crop(truth / 2, boxes[1]))
+    assert torch.equal(stage.scaled, scaled) and torch.equal(stage.mixed, mixed)
+    seen = []
+
+    def spy(rgb, depth, returns=None):
+        seen.append(returns)
+        return (depth * (1 + torch.arange(len(depth)).view(-1, 1, 1, 1)),)
+
+    samples = generate(spy, stage, 3, return_mask=True)
+    assert samples.shape == (3, 2, *stage.mixed.shape[1:])
+    for k in range(3):  # sample k of every image is the k-th block of the batched call
+        assert torch.equal(
+            samples[k], stage.mixed * torch.arange(1 + 2 * k, 3 + 2 * k).view(-1, 1, 1, 1)
+        )
+    assert torch.equal(seen[0], stage.partial.repeat(3, 1, 1, 1))
+    generate(spy, stage, 1)
+    assert seen[1] is None
+    assert torch.equal(compose(samples, stage, "mean", 1.0), samples.mean(dim=0))
 
 
 def test_pdc_propagation_shapes_per_stage():
