@@ -3,6 +3,7 @@ train a preset, evaluate, and judge the issue's criteria.
 
     .venv/bin/python bench/bench_lead.py --preset cpu [--caps /tmp/h6/caps] [--work /tmp/h6]
         [--train-seeds 2,3,4,5,6,8] [--test-seeds 11,12,13] [--threads 1] [--set optim.lr=3e-4]
+        [--stages pdc|mean] [--depth-bias] [--pose-scale]
 
 1. Every seed's capture is simulated once (`lead-simulate --preset demo --seed S`) and cached
    under --caps; the held-out (test) seeds are calibrated (`lead-calibrate`: their TLS stations
@@ -30,11 +31,17 @@ train a preset, evaluate, and judge the issue's criteria.
    TLS stations (`model.metrics.paired_difference`): a station's frames are near-duplicates.
    Between the tables, RMSE and delta < 1.25 by distance from the input footprint: how far
    beyond the Tele-15's field of view each row holds. The ablation rows are the paper's
-   test-time compositions; a model trained with `model.keep_measured` (the cpu and tiny
-   presets) also gets the rows "+keep", what `predict` returns for it (`model.evaluate.KEPT`):
+   test-time compositions; a model trained with `extensions.model.keep_measured` (the cpu and
+   tiny presets) also gets the rows "+keep", what `predict` returns for it (`model.evaluate.KEPT`):
    the baseline criteria are required of both full models, the ablation of the paper's rows,
    and the kept rows' own last step (PDC+keep against the kept mean) is reported.
-The peer figure is MonoDepth2-P (the teacher with P scaling) from the same run, as a ratio.
+5. Optional diagnostics of the same run (`lead_diagnostics.py`), on the held-out test frames:
+   --stages COMPOSITION breaks the PPG chain down stage by stage (how each stage moves the
+   scale, and how near it stays to the returns it is given); --depth-bias gives the input's,
+   the teacher's and every row's bias by ground-truth depth band; --pose-scale compares the pose
+   network's translation on the training frames with the simulator's true path (and GNSS's).
+The peer figures are MonoDepth2-P (the teacher with P scaling) and IP-Basic from the same run,
+as ratios; times are wall and this process's CPU time.
 Exit status 0 when every criterion passes, 1 otherwise.
 """
 
@@ -48,9 +55,7 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-BIN = ROOT / ".venv" / "bin"
+BIN = Path(sys.executable).parent  # the lead-* commands installed beside this interpreter
 ROWS = ("STN", "STN+PPG", "STN+PPG+PDC", "STN+PPG+keep", "STN+PPG+PDC+keep", "IP-Basic",
         "MonoDepth2-P")  # fmt: skip
 SHOWN = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -225,6 +230,20 @@ def reported(table: dict) -> list[tuple[str, bool, str]]:
     return _ablation(table, "outside") + kept_step(table, "all") + kept_step(table, "outside")
 
 
+def diagnostics(args: argparse.Namespace, model, test_src, train_src) -> None:
+    """The optional tables the flags ask for (`lead_diagnostics`)."""
+    if not (args.stages or args.depth_bias or args.pose_scale):
+        return
+    from lead_diagnostics import depth_bias_table, pose_scale_table, stage_table
+
+    if args.stages:
+        stage_table(model, test_src, args.stages)
+    if args.depth_bias:
+        depth_bias_table(model, test_src)
+    if args.pose_scale:
+        pose_scale_table(model, train_src, args.caps)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="cpu", choices=["tiny", "cpu", "paper"])
@@ -251,6 +270,20 @@ def main() -> int:
     )
     ap.add_argument("--max-test", type=int, default=None, help="score at most this many frames")
     ap.add_argument("--no-uncapped", action="store_true", help="skip the table with no GT cap")
+    ap.add_argument(
+        "--stages",
+        choices=("pdc", "mean"),
+        default=None,
+        help="also break this composition's PPG chain down stage by stage (test frames)",
+    )
+    ap.add_argument(
+        "--depth-bias", action="store_true", help="also the bias by ground-truth depth band"
+    )
+    ap.add_argument(
+        "--pose-scale",
+        action="store_true",
+        help="also the pose network's translation against the true path (training frames)",
+    )
     args = ap.parse_args()
     train_seeds, test_seeds = _seeds(args.train_seeds), _seeds(args.test_seeds)
     if set(train_seeds) & set(test_seeds):
@@ -261,17 +294,12 @@ def main() -> int:
     import torch
 
     from dataset.store import DatasetReader
-    from model.config import eval_config, train_config
+    from model.checkpoints import config_differences, latest_checkpoint, stored_config
+    from model.config import RESUME_FREE_KEYS, eval_config, merge_settings, train_config
     from model.data import SubsetSource, with_neighbours
     from model.evaluate import evaluate, write_outputs
     from model.inference import load_checkpoint
-    from model.train import (
-        RESUME_FREE_KEYS,
-        config_changes,
-        describe_changes,
-        latest_checkpoint,
-        train,
-    )
+    from model.train import train
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -306,9 +334,7 @@ def main() -> int:
         )
     overrides = _parse_set(args.set)
     if args.config_json:
-        from model.config import _merge
-
-        overrides = _merge(overrides, json.loads(args.config_json))
+        overrides = merge_settings(overrides, json.loads(args.config_json))
     if args.threads:
         overrides.setdefault("threads", args.threads)
     cfg = train_config(args.preset, overrides)
@@ -316,12 +342,11 @@ def main() -> int:
     if not args.eval_only:
         resume = latest_checkpoint(run) is not None
         if resume and (run / "config.json").exists():
-            saved = json.loads((run / "config.json").read_text())
-            differ = config_changes(cfg.model_dump(mode="json"), saved, RESUME_FREE_KEYS)
+            saved = stored_config(json.loads((run / "config.json").read_text()), str(run))
+            differ = config_differences(cfg, saved, RESUME_FREE_KEYS)
             if differ:
                 raise SystemExit(
-                    f"bench_lead: {run} holds a run of another config "
-                    f"({describe_changes(differ)}); pick --run"
+                    f"bench_lead: {run} holds a run of another config ({differ}); pick --run"
                 )
         total = cfg.optim.teacher_steps + cfg.optim.generator_steps
         last = [time.perf_counter()]
@@ -348,11 +373,11 @@ def main() -> int:
         wall, cpu = t["wall_s"], t["cpu_s"]
     model = load_checkpoint(run / "model.pt")
     ecfg = eval_config({"max_samples": args.max_test, "n_panels": 4})
-    e0 = time.perf_counter()
+    e0, c0 = time.perf_counter(), time.process_time()
     result = evaluate(model, test_src, ecfg, out_dir=run / "eval")
     write_outputs(result, run / "eval")
-    print(f"  evaluated {result.n_images} frames in {time.perf_counter() - e0:.0f} s; "
-          f"tables in {run / 'eval'}")  # fmt: skip
+    print(f"  evaluated {result.n_images} frames in {time.perf_counter() - e0:.0f} s wall, "
+          f"{time.process_time() - c0:.0f} s CPU; tables in {run / 'eval'}")  # fmt: skip
     print(
         f"  ground truth scored: {ecfg.min_depth:g} to {ecfg.max_gt_depth:g} m (lead-eval's default)"
     )
@@ -375,12 +400,15 @@ def main() -> int:
         if (run / "teacher.json").exists():
             src = json.loads((run / "teacher.json").read_text())["source"]
             print(f"  (the generator phase only: the teacher came from {src})")
-    t, f = result.table[TEACHER_P]["outside"]["all"], result.table[FULL]["outside"]["all"]
-    print(f"peer: MonoDepth2-P RMSE {t['rmse']:.3f} m; full model / MonoDepth2-P = "
-          f"{f['rmse'] / t['rmse']:.3f}")  # fmt: skip
+    o = result.table
+    t, ip, f = (o[k]["outside"]["all"] for k in (TEACHER_P, IPB, FULL))
+    print(f"peers (RMSE outside the input): MonoDepth2-P {t['rmse']:.3f} m, IP-Basic "
+          f"{ip['rmse']:.3f} m; full model {f['rmse']:.3f} m = {f['rmse'] / t['rmse']:.3f} x "
+          f"MonoDepth2-P, {f['rmse'] / ip['rmse']:.3f} x IP-Basic")  # fmt: skip
     if FULL_KEPT in result.table:
         k = result.table[FULL_KEPT]["outside"]["all"]
-        print(f"      full model + keep / MonoDepth2-P = {k['rmse'] / t['rmse']:.3f}")
+        print(f"      full model + keep {k['rmse']:.3f} m = {k['rmse'] / t['rmse']:.3f} x "
+              f"MonoDepth2-P, {k['rmse'] / ip['rmse']:.3f} x IP-Basic")  # fmt: skip
     checks = criteria(result.table)
     print("\ncriteria (range bin all; baselines outside the input, ablation over all valid GT):")
     for name, ok, detail in checks:
@@ -389,6 +417,7 @@ def main() -> int:
     for name, ok, detail in reported(result.table):
         print(f"  {'holds' if ok else 'fails'} {name:<50} {detail}")
     print_comparisons(result.comparisons)
+    diagnostics(args, model, test_src, train_src)
     ok = all(c[1] for c in checks)
     print(f"\nbench_lead: {'PASS' if ok else 'FAIL'}")
     return 0 if ok else 1
