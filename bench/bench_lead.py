@@ -391,7 +391,7 @@ def main() -> int:
         uncapped = evaluate(model, test_src, ucfg)
         write_outputs(uncapped, run / "eval_uncapped")
         print_table(uncapped.table, "outside", "No cap (information): outside the input")
-    if wall is not None:
+    if wall is not None and cpu is not None:
         load = os.getloadavg()[0]
         print(
             f"\ntrain time: {wall / 60:.1f} min wall, {cpu / 60:.1f} min CPU "

@@ -28,6 +28,12 @@ def _log_median(x) -> float:
     return float(x.log().float().quantile(0.5).exp()) if x.numel() else math.nan
 
 
+def _nanmedian(values: list[float]) -> float:
+    """The median of the values that are not NaN; NaN when none is (a stage without a ring)."""
+    kept = [v for v in values if not math.isnan(v)]
+    return float(np.median(kept)) if kept else math.nan
+
+
 def stage_rows(model, rgb, part, composition: str) -> list[dict[str, float]]:
     """One frame -> per stage i the per-frame medians of:
 
@@ -89,7 +95,7 @@ def stage_table(model, source, composition: str, seed: int = 0) -> None:
     )
     print("  stage " + "".join(f"{c:>14}" for c in STAGE_COLUMNS))
     for i in range(mc.n_stages):
-        vals = [np.nanmedian([f[i][c] for f in frames]) for c in STAGE_COLUMNS]
+        vals = [_nanmedian([f[i][c] for f in frames]) for c in STAGE_COLUMNS]
         print(f"  {i + 1:5d} " + "".join(f"{v:14.3f}" for v in vals))
 
 
@@ -249,7 +255,9 @@ def pose_scale_table(
         print("\npose scale: no frame pair with a known travel distance")
         return
     index = index[:: max(1, len(index) // max_pairs)][:max_pairs]
-    pose, gnss, cache = [], [], {}
+    pose: list[float] = []
+    gnss: list[float] = []
+    cache: dict[str, tuple] = {}
     with torch.no_grad():
         for i in index:
             s = source.sample(i)

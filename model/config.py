@@ -117,39 +117,31 @@ class OptimConfig(_Strict):
 
 
 class NetworkExtensions(_Strict):
-    """What the networks add to the paper's (model.stn, model.ppg, model.stagenorm)."""
+    """What the networks add to the paper's (model.ppg, model.decoder, model.stn,
+    model.stagenorm); each line says why."""
 
-    # Each generator stage passes on, and the output keeps, the LiDAR's returns: an extender has
-    # no reason to replace a measurement by a guess (model.ppg.keep_measured).
+    # Stages pass on, and the output keeps, the LiDAR's returns: none is replaced by a guess.
     keep_measured: Annotated[bool, GENERATOR] = False
-    # The generator's decoder also takes the full-resolution input features: Monodepth2's finest
-    # skip is at 1/2, so its last stage cannot place a return at its own pixel (model.decoder).
+    # Full-res features into the decoder's last stage: Monodepth2's finest skip is at 1/2.
     generator_full_res_skip: Annotated[bool, GENERATOR] = False
-    # The generator's mask channel marks the LiDAR's returns, not D_i^m > 0, which is dense and
-    # so 1 everywhere: otherwise it cannot tell a return from the teacher (model.stn.encode_depth).
+    # The mask channel marks the returns: D_i^m > 0 is 1 everywhere, hiding them in the teacher.
     generator_return_mask: Annotated[bool, GENERATOR] = False
-    # BatchNorm statistics per PPG stage: each stage's crop is normalised with its own batch's in
-    # training, and shared statistics are an average over all stages' crops (model.stagenorm).
+    # BatchNorm statistics per stage: in training each stage's crop is normalised by its own.
     stage_norm: Annotated[bool, GENERATOR] = False
 
 
 class LossExtensions(_Strict):
-    """What the objectives add to the paper's (model.objectives)."""
+    """What the objectives add to the paper's (model.objectives); each line says why."""
 
-    # Global step from which auto-masking applies: from scratch (no ImageNet weights) it would
-    # mask most of the image at first, where the warp is still worse than none.
+    # Auto-masking from this step on: from scratch it would first mask most of the image.
     automask_after: Annotated[int, Field(ge=0)] = 0
-    # The teacher's partial-depth input keeps a random box of (lo, hi) of its extent while L_part
-    # scores all of it, so the teacher learns to extend rather than to copy its input (None: off).
+    # Teacher input: a random (lo, hi) box of the returns, L_part on all: it learns to extend.
     part_input_keep: tuple[float, float] | None = None
-    # The same crop for the generator's propagation; its pseudo depth and s still come from the
-    # whole partial depth, the better-informed teacher (None: off).
+    # The same crop where the propagation starts; L_pseudo and s still see every return.
     gen_part_input_keep: Annotated[tuple[float, float] | None, GENERATOR] = None
-    # L_part on every generator stage over the measured pixels in its crop: with the input crop
-    # these are measurements hidden from it, so the extension itself is scored (0: off).
+    # L_part on every stage: with the crop, on returns hidden from the generator (0: off).
     w_gen_part: Annotated[float, Field(ge=0), GENERATOR] = 0.0
-    # The pose translation against the GNSS metres driven (PackNet-SfM's velocity supervision):
-    # it fixes the scale the photometric loss leaves free away from the returns (0: off).
+    # Pose translation against GNSS metres driven (PackNet-SfM): the scale away from returns.
     w_travel: Annotated[float, Field(ge=0)] = 0.0
 
 
@@ -257,9 +249,9 @@ PRESETS: dict[str, dict[str, Any]] = {
             },
         },
     },
-    # A run that fits a 2-core CPU in under an hour: the simulated benchmark's preset
-    # (bench/bench_lead.py). A generator step costs about three teacher steps (five stage crops,
-    # two discriminator passes), hence the shorter generator phase.
+    # A run sized for a 2-core CPU: the simulated benchmark's preset (bench/bench_lead.py). A
+    # generator step costs several teacher steps (five stage crops, two discriminator passes),
+    # hence the shorter generator phase.
     "cpu": {
         "checkpoint_every": 200,
         "model": {
