@@ -29,11 +29,13 @@ demo: setup
 test: setup
 	@$(BIN)/ruff format --check .
 	@$(BIN)/ruff check .
+	@$(BIN)/python -m mypy
 	@$(BIN)/python -m pytest -n 2 -q
 
 lint: setup
 	@$(BIN)/ruff format --check .
 	@$(BIN)/ruff check .
+	@$(BIN)/python -m mypy
 
 format: setup
 	@$(BIN)/ruff format .

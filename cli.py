@@ -616,12 +616,19 @@ _SIM_STAGES = {
 }
 
 
-def _simulate_progress():
+def _simulate_progress() -> tuple[Callable[[str, int, int], None] | None, Callable[[], None]]:
     """One rich progress bar per stage on stderr when it is a terminal; otherwise nothing."""
     if not sys.stderr.isatty():
         return None, lambda: None
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TaskID,
+        TextColumn,
+        TimeElapsedColumn,
+    )
 
     bar = Progress(
         TextColumn("{task.description:<20}"),
@@ -630,7 +637,7 @@ def _simulate_progress():
         TimeElapsedColumn(),
         console=Console(stderr=True),
     )
-    tasks: dict[str, int] = {}
+    tasks: dict[str, TaskID] = {}
 
     def update(stage: str, done: int, total: int) -> None:
         if stage not in tasks:

@@ -318,8 +318,21 @@ def train_config(preset: str | None = None, overrides: dict[str, Any] | None = N
             raise ModelError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
         data = merge_settings(data, PRESETS[preset])
     if overrides:
+        _refuse_moved_keys(overrides)
         data = merge_settings(data, overrides)
     return validate(TrainConfig, data, "training config", ModelError)
+
+
+def _refuse_moved_keys(overrides: dict[str, Any]) -> None:
+    """A settings file written for the layout before `extensions` gets the keys' new names."""
+    moved = [
+        f"{old} is now {new}"
+        for old, new in MOVED_KEYS.items()
+        if isinstance(section := overrides.get(old.split(".")[0]), dict)
+        and old.split(".")[1] in section
+    ]
+    if moved:
+        raise ModelError(f"training config: {'; '.join(moved)}")
 
 
 def eval_config(overrides: dict[str, Any] | None = None) -> EvalConfig:

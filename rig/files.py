@@ -17,7 +17,6 @@ import os
 import shutil
 import time
 from pathlib import Path
-from types import TracebackType
 
 from rig.errors import RigError
 
@@ -90,12 +89,7 @@ class OutputFile:
     def __enter__(self) -> OutputFile:
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
         if exc_type is None:
             self.commit()
         else:
@@ -148,12 +142,7 @@ class OutputFolder:
             raise _output_error(self.path, err) from err
         return self.temp_path
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
         if exc_type is not None:
             shutil.rmtree(self.temp_path, ignore_errors=True)
             return

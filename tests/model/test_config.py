@@ -115,3 +115,8 @@ def test_a_removed_option_at_another_value_is_refused_by_name(key, value):
 def test_settings_outside_the_layout_are_still_errors():
     with pytest.raises(ModelError, match="keep_measured"):
         train_config(None, {"model": {"keep_measured": True}})
+
+
+def test_a_settings_file_with_a_moved_key_names_its_new_path():
+    with pytest.raises(ModelError, match=r"loss\.w_travel is now extensions\.loss\.w_travel"):
+        train_config("cpu", {"loss": {"w_travel": 0.1}})

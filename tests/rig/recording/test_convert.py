@@ -12,17 +12,7 @@ from rig.errors import FormatError
 from rig.files import OutputError
 from rig.livox import decode_datagrams
 from rig.recording import LvxReader, PcapReader, convert_recording
-from tests.conftest import (
-    PTP_T0,
-    REAL_CAPTURE,
-    lvx_file,
-    make_packets,
-    pcap_file,
-    requires_real_capture,
-    tele15_stream,
-    udp_frame,
-    write,
-)
+from tests import conftest as fx
 
 
 def payloads_of_pcap(path, **kw) -> list[bytes]:
@@ -34,14 +24,14 @@ def payloads_of_lvx(path) -> list[bytes]:
 
 
 def test_pcap_to_lvx_to_pcap_is_bit_for_bit(tmp_path):
-    stream = tele15_stream(600, seed=4)
-    other = make_packets(2, 5, seed=5, start_ns=PTP_T0 + 10_000)
-    frames = [(PTP_T0 + 10 * i, udp_frame(p)) for i, p in enumerate(stream.payloads)]
+    stream = fx.tele15_stream(600, seed=4)
+    other = fx.make_packets(2, 5, seed=5, start_ns=fx.PTP_T0 + 10_000)
+    frames = [(fx.PTP_T0 + 10 * i, fx.udp_frame(p)) for i, p in enumerate(stream.payloads)]
     # A second LiDAR at another address and some foreign traffic.
-    frames += [(PTP_T0 + 10**6 + i, udp_frame(p, src=("10.222.1.13", 60001)))
+    frames += [(fx.PTP_T0 + 10**6 + i, fx.udp_frame(p, src=("10.222.1.13", 60001)))
                for i, p in enumerate(other.payloads())]  # fmt: skip
-    frames.insert(3, (PTP_T0, udp_frame(b"dns?", dst=("10.222.1.1", 53))))
-    src = write(tmp_path, "in.pcap", pcap_file(frames))
+    frames.insert(3, (fx.PTP_T0, fx.udp_frame(b"dns?", dst=("10.222.1.1", 53))))
+    src = fx.write(tmp_path, "in.pcap", fx.pcap_file(frames))
     expected = payloads_of_pcap(src)
     result = convert_recording(src, tmp_path / "mid.lvx")
     assert result.datagrams == len(expected) == len(stream.payloads) + 5
@@ -61,8 +51,8 @@ def test_pcap_to_lvx_to_pcap_is_bit_for_bit(tmp_path):
 
 
 def test_lvx_to_pcap_without_unix_stamps_uses_the_file_time(tmp_path):
-    pk = make_packets(2, 3, seed=6, start_ns=342_307_696_760, timestamp_type=0)
-    src = write(tmp_path, "a.lvx", lvx_file([[(0, p) for p in pk.payloads()]]))
+    pk = fx.make_packets(2, 3, seed=6, start_ns=342_307_696_760, timestamp_type=0)
+    src = fx.write(tmp_path, "a.lvx", fx.lvx_file([[(0, p) for p in pk.payloads()]]))
     os.utime(src, ns=(1_700_000_000_000_000_000, 1_700_000_000_000_000_000))
     convert_recording(src, tmp_path / "a.pcap")
     chunk = next(PcapReader(tmp_path / "a.pcap").datagram_chunks())
@@ -70,10 +60,10 @@ def test_lvx_to_pcap_without_unix_stamps_uses_the_file_time(tmp_path):
     np.testing.assert_array_equal(chunk.capture_ns, expect)
 
 
-@requires_real_capture
+@fx.requires_real_capture
 def test_real_capture_round_trips_through_lvx(tmp_path):
-    expected = payloads_of_pcap(REAL_CAPTURE)
-    convert_recording(REAL_CAPTURE, tmp_path / "real.lvx")
+    expected = payloads_of_pcap(fx.REAL_CAPTURE)
+    convert_recording(fx.REAL_CAPTURE, tmp_path / "real.lvx")
     assert payloads_of_lvx(tmp_path / "real.lvx") == expected
     convert_recording(tmp_path / "real.lvx", tmp_path / "real.pcap")
     assert payloads_of_pcap(tmp_path / "real.pcap") == expected
@@ -83,18 +73,20 @@ def test_real_capture_round_trips_through_lvx(tmp_path):
 
 @pytest.mark.parametrize("suffix", [".ply", ".las", ".csv"])
 def test_convert_exports_points(tmp_path, suffix):
-    pk = make_packets(2, 4, seed=7)
-    src = write(tmp_path, "a.pcap", pcap_file([(PTP_T0, udp_frame(p)) for p in pk.payloads()]))
+    pk = fx.make_packets(2, 4, seed=7)
+    src = fx.write(
+        tmp_path, "a.pcap", fx.pcap_file([(fx.PTP_T0, fx.udp_frame(p)) for p in pk.payloads()])
+    )
     result = convert_recording(src, tmp_path / f"a{suffix}")
     assert result.points == int(pk.valid.sum())
 
 
 def test_convert_bad_input_leaves_nothing(tmp_path):
-    pk = make_packets(2, 3, seed=8).payloads()
+    pk = fx.make_packets(2, 3, seed=8).payloads()
     bad = bytearray(pk[1])
     bad[9] = 2
-    data = lvx_file([[(0, pk[0]), (0, pk[1])], [(0, pk[2][:-100])]])
-    src = write(tmp_path, "bad.lvx", data)
+    data = fx.lvx_file([[(0, pk[0]), (0, pk[1])], [(0, pk[2][:-100])]])
+    src = fx.write(tmp_path, "bad.lvx", data)
     for out in ("o.pcap", "o.lvx", "o.ply"):
         with pytest.raises(FormatError, match="LVX package needs 1363 bytes"):
             convert_recording(src, tmp_path / out)
@@ -106,7 +98,7 @@ def test_convert_bad_input_leaves_nothing(tmp_path):
 
 
 def test_convert_refuses_to_overwrite_its_input(tmp_path):
-    src = write(tmp_path, "in.pcap", stream_pcap())
+    src = fx.write(tmp_path, "in.pcap", stream_pcap())
     before = src.read_bytes()
     with pytest.raises(FormatError, match="is the input file"):
         convert_recording(src, tmp_path / "." / "in.pcap")
@@ -114,7 +106,7 @@ def test_convert_refuses_to_overwrite_its_input(tmp_path):
 
 
 def test_output_in_a_missing_or_file_folder_is_a_typed_error(tmp_path):
-    src = write(tmp_path, "in.pcap", stream_pcap())
+    src = fx.write(tmp_path, "in.pcap", stream_pcap())
     (tmp_path / "afile").write_bytes(b"")
     for out in (tmp_path / "nodir" / "x.lvx", tmp_path / "afile" / "x.csv"):
         with pytest.raises(OutputError, match=f"cannot write {out}"):
@@ -123,5 +115,7 @@ def test_output_in_a_missing_or_file_folder_is_a_typed_error(tmp_path):
 
 
 def stream_pcap() -> bytes:
-    stream = tele15_stream(30)
-    return pcap_file([(int(t), udp_frame(p)) for t, p in zip(stream.stamps_ns, stream.payloads)])
+    stream = fx.tele15_stream(30)
+    return fx.pcap_file(
+        [(int(t), fx.udp_frame(p)) for t, p in zip(stream.stamps_ns, stream.payloads)]
+    )

@@ -9,23 +9,13 @@ import numpy as np
 
 from rig.livox import ImuSamples, LidarPoints
 from rig.recording import LvxDevice, LvxWriter, PcapReader, Recording, open_recording
-from tests.conftest import (
-    PTP_T0,
-    REAL_CAPTURE,
-    lvx_file,
-    make_packets,
-    pcap_file,
-    requires_real_capture,
-    tele15_stream,
-    udp_frame,
-    write,
-)
+from tests import conftest as fx
 from tests.rig.recording.conftest import pcap_of
 
 
 def test_chunks_keep_file_order_across_blocks(tmp_path):
-    stream = tele15_stream(300, seed=1)
-    path = write(tmp_path, "c.pcap", pcap_of(stream.payloads))
+    stream = fx.tele15_stream(300, seed=1)
+    path = fx.write(tmp_path, "c.pcap", pcap_of(stream.payloads))
     rec = Recording(path, PcapReader(path, block_size=50_000))
     batches = list(rec.chunks())
     assert len(batches) > 5
@@ -36,8 +26,8 @@ def test_chunks_keep_file_order_across_blocks(tmp_path):
 
 
 def test_pcap_frames_are_the_lvx_writer_frames(tmp_path):
-    stream = tele15_stream(700, seed=2)  # 280 ms
-    pcap = write(tmp_path, "f.pcap", pcap_of(stream.payloads))
+    stream = fx.tele15_stream(700, seed=2)  # 280 ms
+    pcap = fx.write(tmp_path, "f.pcap", pcap_of(stream.payloads))
     with LvxWriter(tmp_path / "f.lvx", [LvxDevice()]) as w:
         w.write_many(stream.payloads)
     rec = Recording(pcap, PcapReader(pcap, block_size=100_000))
@@ -54,13 +44,13 @@ def test_pcap_frames_are_the_lvx_writer_frames(tmp_path):
 
 
 def test_stats_count_skipped_and_bad_traffic(tmp_path):
-    good = make_packets(2, 3).payloads()
+    good = fx.make_packets(2, 3).payloads()
     bad = bytearray(good[1])
     bad[0] = 4  # wrong version: in auto mode it does not look like Livox at all
     short = good[2][:100]  # Livox-looking but cut short: a bad packet
-    frames = [udp_frame(good[0]), udp_frame(bytes(bad)), udp_frame(short),
-              udp_frame(good[2], protocol=6)]  # fmt: skip
-    path = write(tmp_path, "b.pcap", pcap_file([(PTP_T0, f) for f in frames]))
+    frames = [fx.udp_frame(good[0]), fx.udp_frame(bytes(bad)), fx.udp_frame(short),
+              fx.udp_frame(good[2], protocol=6)]  # fmt: skip
+    path = fx.write(tmp_path, "b.pcap", fx.pcap_file([(fx.PTP_T0, f) for f in frames]))
     rec = open_recording(path, strict=False)
     assert sum(len(b.packets) for b in rec.chunks()) == 1
     assert rec.stats.skipped == {"non_livox": 1, "non_udp": 1}
@@ -71,17 +61,17 @@ def test_stats_count_skipped_and_bad_traffic(tmp_path):
 
 
 def test_lvx_stats_in_lenient_mode(tmp_path):
-    pk = make_packets(2, 2).payloads()
-    data = bytearray(lvx_file([[(0, pk[0])], [(0, pk[1])]]))
+    pk = fx.make_packets(2, 2).payloads()
+    data = bytearray(fx.lvx_file([[(0, pk[0])], [(0, pk[1])]]))
     struct.pack_into("<Q", data, 24 + 5 + 59 + 24 + 1363 + 16, 5)  # frame 1 index 5
-    rec = open_recording(write(tmp_path, "i.lvx", bytes(data)), strict=False)
+    rec = open_recording(fx.write(tmp_path, "i.lvx", bytes(data)), strict=False)
     assert sum(len(b.packets) for b in rec.chunks()) == 2
     assert rec.stats.bad == {"frame_index": 1}
 
 
-@requires_real_capture
+@fx.requires_real_capture
 def test_real_capture_oracles_through_open_recording():
-    with open_recording(REAL_CAPTURE) as rec:
+    with open_recording(fx.REAL_CAPTURE) as rec:
         assert rec.format == "pcap"
         batches = list(rec.chunks())
     pk = np.concatenate([b.packets for b in batches])
@@ -108,9 +98,9 @@ def test_real_capture_oracles_through_open_recording():
     assert rec.stats.skipped == {} and rec.stats.bad == {}
 
 
-@requires_real_capture
+@fx.requires_real_capture
 def test_real_capture_sweeps_and_frames():
-    rec = open_recording(REAL_CAPTURE)
+    rec = open_recording(fx.REAL_CAPTURE)
     sweeps = list(rec.sweeps(100_000_000))
     assert len(sweeps) == 4 and sum(len(s.points) for s in sweeps) == 88_896
     assert sum(len(s.imu) for s in sweeps) == 74
