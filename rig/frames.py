@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,6 +79,7 @@ TIMESTAMPS_FILE = "timestamps.csv"
 _CSV_HEADER = ["file", "timestamp_ns"]
 _ENCODED_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
 _LOSSY_SUFFIXES = (".jpg", ".jpeg")
+_INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
 
 
 @dataclass(frozen=True)
@@ -139,10 +141,103 @@ def _decode_raw(data: bytes, path: Path, fmt: RawFormat | None) -> np.ndarray:
     return img.astype(np.uint16 if fmt.bits > 8 else np.uint8)
 
 
-def _decode_encoded(data: bytes, path: Path) -> np.ndarray:
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+# Pixels an image may declare: far above any camera (16384 x 8192), far below what exhausts
+# memory when decoded. Checked on the header, before anything is allocated.
+MAX_IMAGE_PIXELS = 1 << 27
+_DEFLATE_RATIO = 1032  # the most a deflate (zlib) stream expands: PNG and deflated TIFF
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # by colour type
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers
+
+
+def declared_image(data: bytes) -> tuple[int, int, int, int | None] | None:
+    """What an encoded image's header declares: (width, height, decoded bytes, the most its
+    encoding expands, or None when unbounded), for PNG, JPEG and TIFF; None for anything else
+    (the decoder then judges the file)."""
+    if data.startswith(_PNG_MAGIC) and len(data) >= 26 and data[12:16] == b"IHDR":
+        w, h, bits, colour = struct.unpack(">IIBB", data[16:26])
+        row = (w * _PNG_CHANNELS.get(colour, 4) * max(bits, 1) + 7) // 8
+        return w, h, h * (1 + row), _DEFLATE_RATIO
+    if data[:2] == b"\xff\xd8":
+        return _jpeg_declared(data)
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        return _tiff_declared(data)
+    return None
+
+
+def _jpeg_declared(data: bytes) -> tuple[int, int, int, int | None] | None:
+    pos = 2
+    while pos + 9 < len(data):
+        if data[pos] != 0xFF:
+            return None
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        (length,) = struct.unpack(">H", data[pos + 2 : pos + 4])
+        if marker in _JPEG_SOF:
+            h, w, comps = struct.unpack(">HHB", data[pos + 5 : pos + 10])
+            return w, h, w * h * comps, None
+        pos += 2 + length
+    return None
+
+
+def _tiff_declared(data: bytes) -> tuple[int, int, int, int | None] | None:
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(io.BytesIO(data)) as tif:
+            page = tif.pages.first
+            shape, compression = page.shape, int(page.compression)
+            itemsize = 1 if page.dtype is None else page.dtype.itemsize
+    except Exception:  # tifffile raises many kinds: the decoder then refuses the file
+        return None
+    h, w = (int(shape[0]), int(shape[1])) if len(shape) >= 2 else (1, int(np.prod(shape)))
+    nbytes = int(np.prod(shape, dtype=np.int64)) * itemsize
+    ratio = {1: 1, 8: _DEFLATE_RATIO, 32946: _DEFLATE_RATIO}.get(compression)
+    return w, h, nbytes, ratio
+
+
+def check_declared_size(data: bytes, path: Path, size: tuple[int, int] | None = None) -> None:
+    """Refuse an image whose header declares more pixels than `MAX_IMAGE_PIXELS`, more than its
+    bytes can hold, or another size than `size` = (width, height), before it is decoded."""
+    declared = declared_image(data)
+    if declared is None:
+        return
+    w, h, nbytes, ratio = declared
+    if w * h > MAX_IMAGE_PIXELS:
+        raise CameraError(
+            f"{path}: the header declares {w}x{h} pixels, more than the {MAX_IMAGE_PIXELS:,} "
+            "an image may have"
+        )
+    if ratio is not None and nbytes > ratio * len(data):
+        raise CameraError(
+            f"{path}: the header declares {w}x{h} pixels ({nbytes:,} bytes), more than its "
+            f"{len(data):,} bytes can hold (truncated, or a decompression bomb)"
+        )
+    if size is not None and (w, h) != tuple(size):
+        raise CameraError(f"{path}: expected a {size[0]}x{size[1]} image, found {w}x{h}")
+
+
+def decode_image(
+    data: bytes, path: Path, flags: int = cv2.IMREAD_UNCHANGED, size: tuple[int, int] | None = None
+) -> np.ndarray:
+    """OpenCV's decoding of an encoded image, its header checked first (`check_declared_size`);
+    CameraError for an empty, unreadable or oversized file."""
+    if not data:
+        raise CameraError(f"{path}: an empty file, not an image")
+    check_declared_size(data, path, size)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as err:
+        raise CameraError(f"{path}: not a readable image ({' '.join(str(err).split())})") from None
     if img is None:
         raise CameraError(f"{path}: not a readable image (corrupt or truncated?)")
+    return img
+
+
+def _decode_encoded(data: bytes, path: Path, size: tuple[int, int] | None) -> np.ndarray:
+    img = decode_image(data, path, cv2.IMREAD_UNCHANGED, size)
     if img.dtype not in (np.uint8, np.uint16):
         raise CameraError(f"{path}: expected 8- or 16-bit pixels, found {img.dtype}")
     if img.ndim == 3 and img.shape[2] == 1:
@@ -179,7 +274,8 @@ def read_image(
     elif suffix in _ENCODED_SUFFIXES:
         if pattern is not None and suffix in _LOSSY_SUFFIXES:
             raise CameraError(f"{path}: a Bayer mosaic cannot be stored as lossy JPEG")
-        img = _decode_encoded(_read_bytes(path), path)
+        expected = None if size is None else (int(size[0]), int(size[1]))
+        img = _decode_encoded(_read_bytes(path), path, expected)
     else:
         raise CameraError(f"{path}: unsupported image type {suffix!r} (png, tif, jpg, raw)")
     if pattern is not None:
@@ -236,11 +332,16 @@ def _parse_timestamps(folder: Path) -> tuple[list[str], np.ndarray]:
                 f"{csv_path}: line {line}: expected a plain file name, found {name!r}"
             )
         try:
-            stamps.append(int(stamp))
+            value = int(stamp)
         except ValueError as err:
             raise CameraError(
                 f"{csv_path}: line {line}: expected an integer timestamp_ns, found {stamp!r}"
             ) from err
+        if not _INT64_MIN <= value <= _INT64_MAX:
+            raise CameraError(
+                f"{csv_path}: line {line}: timestamp_ns {stamp[:30]} does not fit 64 bits"
+            )
+        stamps.append(value)
         names.append(name)
         lines.append(line)
     if len(set(names)) != len(names):
@@ -293,6 +394,26 @@ class FrameFolder:
 
     def __len__(self) -> int:
         return len(self._paths)
+
+    def check_size(self, size: tuple[int, int], what: str) -> None:
+        """CameraError unless the first frame is `size` = (width, height) pixels, as its header
+        declares (nothing is decoded); `what` names where `size` comes from. Intrinsics of
+        another size would make every image-sized buffer of that size."""
+        if not self._paths:
+            return
+        path = self._paths[0]
+        if path.suffix.lower() == ".raw" and self.raw_format is not None:
+            found = (self.raw_format.width, self.raw_format.height)
+        else:
+            declared = declared_image(_read_bytes(path))
+            if declared is None:
+                return  # not a header we read: loading the frame checks it
+            found = declared[:2]
+        if found != (int(size[0]), int(size[1])):
+            raise CameraError(
+                f"{self.path}: the frames are {found[0]}x{found[1]} pixels ({path.name}), "
+                f"{what} {size[0]}x{size[1]}"
+            )
 
     def frame(self, i: int) -> CameraFrame:
         """The i-th frame in time order (negative indices count from the end)."""

@@ -217,7 +217,9 @@ def test_no_packets_is_an_error_and_leaves_no_file(tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_ctrl_c_finishes_a_valid_file(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_finishes_a_valid_file(tmp_path, sig):
+    """systemd, docker and `timeout` stop with SIGTERM: it ends a recording as Ctrl-C does."""
     replay = ReplayPackets.from_payloads(synthetic_stream(), 400_000)
     out = tmp_path / "int.pcap"
     with FakeTele15(replay) as fake:
@@ -232,7 +234,7 @@ def test_ctrl_c_finishes_a_valid_file(tmp_path):
             while fake.stats.packets_sent < 200 and time.monotonic() < deadline:
                 time.sleep(0.02)
             assert fake.stats.packets_sent >= 200, "the recorder never started sampling"
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
             stdout, _ = proc.communicate(timeout=20.0)
         finally:
             proc.kill()

@@ -4,8 +4,8 @@ The steps: listen on the data port; unless listening only, find the LiDAR (its a
 discovery broadcast) and connect (handshake, heartbeat); start the GNSS time sync when asked;
 open the writer the output's suffix calls for; start sampling and write every batch the
 receiver hands over until the duration, the packet count or Ctrl-C; then stop sampling and
-disconnect. The first Ctrl-C ends the recording cleanly, after writing what was received (the
-file is complete); a second one interrupts as usual.
+disconnect. The first Ctrl-C or SIGTERM ends the recording cleanly, after writing what was
+received (the file is complete); a second one interrupts as usual.
 
 What happens on the way (the LiDAR found, the counts after each batch, a warning) goes to a
 `RecordMonitor`, which the shell turns into its live display.
@@ -80,8 +80,9 @@ class RecordStatus:
 
 @dataclass(frozen=True)
 class RecordResult:
-    """What `record` wrote: `packets` datagrams to `path`; interrupted: ended by Ctrl-C;
-    status: the final counts; lidar: the LiDAR discovery found (None without discovery)."""
+    """What `record` wrote: `packets` datagrams to `path`; interrupted: ended by Ctrl-C or
+    SIGTERM; status: the final counts; lidar: the LiDAR discovery found (None without
+    discovery)."""
 
     path: Path
     packets: int
@@ -249,24 +250,30 @@ def write_batch_lvx(writer: LvxWriter, batch: DatagramBatch, device_index: int =
 
 
 class _StopOnCtrlC:
-    """The first Ctrl-C calls `stop` (the recording ends after writing what was received, never in
-    the middle of a write); a second one interrupts as usual. `restore()` says whether it fired.
-    Signal handlers belong to the main thread: elsewhere this does nothing."""
+    """The first Ctrl-C or SIGTERM (systemd, docker and `timeout` stop a program with it) calls
+    `stop`: the recording ends after writing what was received, never in the middle of a write;
+    a second one interrupts as usual. `restore()` says whether it fired. Signal handlers belong
+    to the main thread: elsewhere this does nothing."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self, stop: Callable[[], None]) -> None:
         self.fired = False
         self._stop = stop
-        self._previous: _SignalHandler = None
+        self._previous: dict[int, _SignalHandler] = {}
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         self.fired = True
-        signal.signal(signal.SIGINT, self._previous)
+        self._put_back()
         self._stop()
 
+    def _put_back(self) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous = {}
+
     def restore(self) -> bool:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
+        self._put_back()
         return self.fired

@@ -211,12 +211,22 @@ class PcapReader:
         """The Livox UDP payloads, one `DatagramChunk` per block of the file, in file order."""
         self.counts = TrafficCounts(self.strict)
         walk = self._walk_pcap if self.format == "pcap" else self._walk_pcapng
+        found = False
         for block in walk():
             chunk = udp_datagrams(
                 block.data, block.base, block.frames, self.linktype, self.port, self.counts
             )
             if chunk is not None and len(chunk):
+                found = True
                 yield chunk
+        if self.strict and not found and self.counts.skipped:
+            # Traffic, but none of it Livox: the wrong file or the wrong port, not a recording.
+            what = ", ".join(f"{k} {v:,}" for k, v in sorted(self.counts.skipped.items()))
+            if self.port is None:
+                wanted, hint = "no Livox datagram", "; --port N reads one UDP port's datagrams"
+            else:
+                wanted, hint = f"no datagram to UDP port {self.port}", ""
+            raise FormatError(f"{self.path}: {wanted} among its frames (skipped: {what}){hint}")
 
     def _truncated(self, offset: int, have: int, need: int) -> None:
         message = (
@@ -255,6 +265,10 @@ class PcapReader:
                         break
                     if i + 16 + caplen > n:
                         break
+                    if origlen == 0:  # no link layer is 0 bytes long: zero padding, a wiped tail
+                        fail("record", "pcap record of a 0-byte packet (zero padding?)", base + i)
+                        i += 16 + caplen
+                        continue
                     if caplen > origlen:
                         fail(
                             "record",

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
+
+import cv2
 import numpy as np
 import pytest
 
@@ -155,6 +159,8 @@ def _valid_folder(tmp_path):
             "'frame_000000.png' is listed more than once",
         ),
         ("file,timestamp_ns\nframe_000000.png,1\nnope.png,2\n", "are missing, first 'nope.png'"),
+        ("file,timestamp_ns\nframe_000000.png,9223372036854775808\n", "does not fit 64 bits"),
+        ("file,timestamp_ns\nframe_000000.png,-99999999999999999999\n", "does not fit 64 bits"),
     ],
 )
 def test_bad_timestamps_csv(tmp_path, csv_text, message):
@@ -185,6 +191,47 @@ def test_bad_folders_and_images(tmp_path):
     (folder / "frame_000002.png").unlink()
     with pytest.raises(CameraError, match=r"frame_000002\.png is missing"):
         frames.load(2)
+
+
+def _png_header(width: int, height: int, body: bytes = b"") -> bytes:
+    """A PNG's signature and IHDR (8-bit RGB) declaring width x height, then `body`."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    chunk = struct.pack(">I", 13) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    return b"\x89PNG\r\n\x1a\n" + chunk + body
+
+
+@pytest.mark.parametrize("fmt", [".png", ".jpg", ".tif"])
+def test_the_declared_size_is_read_from_the_header(fmt):
+    img = _smooth_rgb(30, 40)
+    ok, buf = cv2.imencode(fmt, img)
+    assert ok
+    assert fr.declared_image(buf.tobytes())[:2] == (40, 30)
+
+
+def test_empty_truncated_and_oversized_images_are_refused_before_decoding(tmp_path):
+    """No OpenCV error escapes, and no pixel is allocated for a size the file cannot hold."""
+    cases = {
+        "empty.png": (b"", "an empty file, not an image"),
+        "cut.png": (_png_header(8, 8), "not a readable image"),
+        "wide.png": (_png_header(20000, 20000), r"declares 20000x20000 pixels, more than the"),
+        "dense.png": (_png_header(10000, 10000, bytes(1000)), r"more than its 1,033 bytes"),
+        "noise.jpg": (b"\xff\xd8" + bytes(64), "not a readable image"),
+    }
+    for name, (data, message) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(CameraError, match=message):
+            fr.read_image(tmp_path / name)
+    fr.write_frames(tmp_path / "ok", [_smooth_rgb(8, 12)], STAMPS[:1], fmt="png")
+    with pytest.raises(CameraError, match="expected a 9x9 image, found 12x8"):
+        fr.read_image(tmp_path / "ok" / "frame_000000.png", size=(9, 9))
+
+
+def test_check_size_compares_the_first_frame_with_the_intrinsics(tmp_path):
+    frames = fr.FrameFolder(_valid_folder(tmp_path))
+    frames.check_size((8, 8), "the intrinsics are for")
+    with pytest.raises(CameraError, match=r"frames are 8x8 pixels \(frame_000000\.png\), the "
+                       r"intrinsics are for 40000x30000"):  # fmt: skip
+        frames.check_size((40000, 30000), "the intrinsics are for")
 
 
 def test_bad_raw_and_jpeg_inputs(tmp_path):

@@ -232,6 +232,31 @@ def test_caplen_above_origlen_is_a_bad_record(tmp_path):
     assert got == payloads[1:2] and reader.bad == {"record": 1}
 
 
+def test_a_tail_of_zero_padding_is_a_bad_record_not_short_frames(tmp_path):
+    data, payloads = good_capture(3)
+    path = write(tmp_path, "z.pcap", data + bytes(16 * 1000))  # a wiped or preallocated tail
+    with pytest.raises(FormatError, match=r"record of a 0-byte packet \(zero padding\?\)") as e:
+        read_all(path)
+    assert e.value.offset == len(data)
+    reader, got, _, _, _ = read_all(path, strict=False)
+    assert got == payloads and reader.bad == {"record": 1000} and reader.skipped == {}
+
+
+def test_a_capture_without_livox_datagrams_is_refused_when_strict(tmp_path):
+    not_livox = b"\x04" + bytes(30)  # protocol version 4
+    frames = [udp_frame(b"hello", dst=("10.222.1.1", 53)), udp_frame(not_livox)]
+    path = write(tmp_path, "dns.pcap", pcap_file([(T0 + i, f) for i, f in enumerate(frames)]))
+    with pytest.raises(FormatError, match=r"no Livox datagram among its frames \(skipped: "
+                       r"non_livox 2\); --port N"):  # fmt: skip
+        read_all(path)
+    with pytest.raises(FormatError, match=r"no datagram to UDP port 56002 .*skipped: port 2"):
+        read_all(path, port=56002)
+    reader, got, _, _, _ = read_all(path, strict=False)
+    assert got == [] and reader.skipped == {"non_livox": 2}
+    _, got, _, _, _ = read_all(path, port=53)  # a port given: its datagrams, Livox or not
+    assert got == [b"hello"]
+
+
 def test_inconsistent_udp_length(tmp_path):
     payloads, stamps = livox_frames(2)
     frames = [
