@@ -1,8 +1,9 @@
 """The command-line shell: the only module that prints, reads config files and sets exit codes.
 
-Each command is a `<name>_main(argv)` function registered in `pyproject.toml`. Library errors
-(`rig.errors.LeadError` and its subclasses) become one line on stderr and exit code 2; heavy
-imports happen inside the commands so that `--help` is instant.
+Each command is a `<name>_main(argv)` function registered in `pyproject.toml`. Every failure
+becomes one line on stderr (`_run`): exit 2 on bad input (`rig.errors.LeadError` and its
+subclasses, a path that cannot be used), 1 when the run failed (a full disk, out of memory),
+130 on Ctrl-C or SIGTERM. Heavy imports happen inside the commands so that `--help` is instant.
 """
 
 from __future__ import annotations
@@ -21,53 +22,107 @@ if TYPE_CHECKING:
     from rig.live.control import DiscoveredLidar
     from rig.live.record import RecordStatus
 
+EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, as a shell reports it
+
+# OS errors that say the machine failed the run (exit 1: free space and run again), not that
+# a path given was wrong (exit 2: no such file, a read-only or forbidden folder, ...).
+_MACHINE_ERRNOS = frozenset(
+    ("ENOSPC", "EDQUOT", "EFBIG", "EIO", "ENOMEM", "EMFILE", "ENFILE", "ENOBUFS")
+)
 
 
 def _run(
     body: Callable[[argparse.Namespace], int | None], parser: argparse.ArgumentParser, argv
 ) -> int:
-    """Parse, run, and turn the package's errors into a one-line message and exit code 2."""
+    """Parse, run, and turn every failure into one line on stderr: exit 2 for bad input (the
+    package's errors, a path that cannot be used), 1 when the run failed (a full disk, out of
+    memory, an unexpected error), 130 on Ctrl-C or SIGTERM. Library warnings are silenced and
+    tracebacks kept back unless --verbose."""
+    import os
     import signal
+    import warnings
 
-    from rig.errors import LeadError
-
+    parser.add_argument(
+        "--verbose",
+        action="store_true",
+        help="show library warnings, and the traceback of an unexpected error",
+    )
     args = parser.parse_args(argv)
     # SIGTERM takes the Ctrl-C path, so writers remove their temporary files on the way out.
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    saved_env = os.environ.get("PYTHONWARNINGS")
     try:
-        return int(body(args) or 0)
-    except LeadError as err:
-        return _fail(parser, str(err))
-    except FileNotFoundError as err:
-        return _fail(parser, f"no such file: {err.filename}")
-    except IsADirectoryError as err:
-        return _fail(parser, f"expected a file, got a directory: {err.filename}")
-    except PermissionError as err:
-        return _fail(parser, f"permission denied: {err.filename}")
+        with warnings.catch_warnings():
+            if not args.verbose:
+                warnings.simplefilter("ignore")
+                os.environ["PYTHONWARNINGS"] = "ignore"  # worker processes too
+            return int(body(args) or 0)
     except BrokenPipeError:
         # The reader went away (`lead-inspect --json | head`): not an error worth a traceback.
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_BROKEN_PIPE
     except KeyboardInterrupt:
         print(f"{parser.prog}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except Exception as err:
+        code, message = _failure(err)
+        if args.verbose and code == EXIT_FAILED:
+            import traceback
+
+            traceback.print_exc()
+        return _fail(parser, message, code)
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if saved_env is None:
+            os.environ.pop("PYTHONWARNINGS", None)
+        else:
+            os.environ["PYTHONWARNINGS"] = saved_env
+
+
+def _failure(err: Exception) -> tuple[int, str]:
+    """The exit code and the one-line message of a failed run."""
+    import errno
+
+    from rig.errors import LeadError
+
+    if isinstance(err, OSError) and errno.errorcode.get(err.errno or 0) in _MACHINE_ERRNOS:
+        if isinstance(err, LeadError):  # an OutputError: it names the output
+            return EXIT_FAILED, str(err)
+        where = f": {err.filename}" if err.filename else ""
+        return EXIT_FAILED, f"{err.strerror or err}{where}"
+    if isinstance(err, LeadError):
+        return EXIT_BAD_INPUT, str(err)
+    if isinstance(err, FileNotFoundError):
+        return EXIT_BAD_INPUT, f"no such file: {err.filename}"
+    if isinstance(err, IsADirectoryError):
+        return EXIT_BAD_INPUT, f"expected a file, got a directory: {err.filename}"
+    if isinstance(err, PermissionError):
+        return EXIT_BAD_INPUT, f"permission denied: {err.filename}"
+    if isinstance(err, OSError):
+        where = f": {err.filename}" if err.filename else ""
+        return EXIT_BAD_INPUT, f"{err.strerror or err}{where}"
+    if isinstance(err, MemoryError):
+        return EXIT_FAILED, f"out of memory ({err or 'no detail'})"
+    return EXIT_FAILED, f"unexpected {type(err).__name__}: {err} (--verbose shows the traceback)"
 
 
 def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def _fail(parser: argparse.ArgumentParser, message: str) -> int:
+_MAX_MESSAGE = 1000  # characters: a message quoting its input must not flood the terminal
+
+
+def _fail(parser: argparse.ArgumentParser, message: str, code: int = EXIT_BAD_INPUT) -> int:
     # One line whatever the message (pydantic's validation errors span several).
-    print(f"{parser.prog}: error: {' '.join(message.split())}", file=sys.stderr)
-    return EXIT_BAD_INPUT
+    text = " ".join(message.split())
+    if len(text) > _MAX_MESSAGE:
+        text = text[: _MAX_MESSAGE - 3] + "..."
+    print(f"{parser.prog}: error: {text}", file=sys.stderr)
+    return code
 
 
 class _Parser(argparse.ArgumentParser):
@@ -108,8 +163,8 @@ def _record_parser() -> argparse.ArgumentParser:
         "lead-record",
         "Record a live Livox Tele-15 (SDK-1) to an LVX or pcap file.\n\n"
         "Connects (handshake, heartbeat, start sampling), optionally sets the LiDAR's UTC from a\n"
-        "GNSS receiver's NMEA RMC sentences, and records until --duration, --packets or Ctrl-C\n"
-        "(which leaves a complete file). Example:\n"
+        "GNSS receiver's NMEA RMC sentences, and records until --duration, --packets, Ctrl-C or\n"
+        "SIGTERM (which leave a complete file). Example:\n"
         "  lead-record drive.lvx --lidar-ip 192.168.1.12 --host-ip 192.168.1.50 --duration 60",
     )
     p.add_argument("out", help="output file, .lvx or .pcap")
@@ -721,7 +776,6 @@ def train_main(argv: Sequence[str] | None = None) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    import json as _json
     from pathlib import Path
 
     import yaml
@@ -738,9 +792,9 @@ def _train(args: argparse.Namespace) -> int:
         and run_cfg is not None
         and run_cfg.exists()
     ):
-        from model.checkpoints import stored_config
+        from model.checkpoints import read_run_json, stored_config
 
-        cfg = stored_config(_json.loads(run_cfg.read_text()), str(run_cfg))  # the run's own config
+        cfg = stored_config(read_run_json(run_cfg), str(run_cfg))  # the run's own config
     else:
         cfg = train_config(args.preset, overrides)
     if args.dump_config:
@@ -776,7 +830,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _train_progress(total: int):
-    """A rich bar with the phase and the latest losses; returns (callback, stop)."""
+    """A rich bar with the phase and the latest losses on a terminal; returns (callback, stop)."""
     from rich.console import Console
     from rich.progress import (
         BarColumn,
@@ -787,6 +841,7 @@ def _train_progress(total: int):
         TimeRemainingColumn,
     )
 
+    console = Console(stderr=True)
     bar = Progress(
         TextColumn("{task.fields[phase]:>9}"),
         BarColumn(),
@@ -794,7 +849,8 @@ def _train_progress(total: int):
         TimeElapsedColumn(),
         TimeRemainingColumn(),
         TextColumn("{task.fields[losses]}"),
-        console=Console(stderr=True),
+        console=console,
+        disable=not console.is_terminal,  # a log file gets the result, not the bar's frames
     )
     task = bar.add_task("train", total=total, phase="", losses="")
     started = False
@@ -853,12 +909,14 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    import contextlib
     from pathlib import Path
 
     from model.config import eval_config
     from model.data import open_split
     from model.evaluate import evaluate, table_json, to_markdown, write_outputs
     from model.inference import load_checkpoint
+    from rig.files import NewEntries
 
     overrides = dict(_load_config_file(args.config)) if args.config else {}
     if args.max_gt_depth is not None:
@@ -866,13 +924,16 @@ def _eval(args: argparse.Namespace) -> int:
     cfg = eval_config(overrides)
     model = load_checkpoint(args.checkpoint, device=cfg.device)
     source = open_split(args.dataset, cfg.split)
+    out = Path(args.out) if args.out else None
     update, stop = _eval_progress()
-    try:
-        result = evaluate(model, source, cfg, Path(args.out) if args.out else None, progress=update)
-    finally:
-        stop()
-    if args.out:
-        write_outputs(result, Path(args.out))
+    # A refused evaluation (a bad sample half way) leaves --out as it found it.
+    with NewEntries(out) if out else contextlib.nullcontext():
+        try:
+            result = evaluate(model, source, cfg, out, progress=update)
+        finally:
+            stop()
+        if out:
+            write_outputs(result, out)
     if args.json:
         _print_json(table_json(result))
     else:
@@ -884,12 +945,14 @@ def _eval_progress():
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    console = Console(stderr=True)
     bar = Progress(
         TextColumn("evaluating"),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
-        console=Console(stderr=True),
+        console=console,
+        disable=not console.is_terminal,  # a log file gets the table, not the bar's frames
     )
     task = bar.add_task("eval", total=None)
     bar.start()

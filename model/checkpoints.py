@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import nn
 
 from model.config import (
     GENERATOR_PHASE_KEYS,
@@ -65,7 +66,61 @@ def load_state(path: Path, device: torch.device | str = "cpu") -> dict[str, Any]
         raise ModelError(
             f"{path}: expected a lead checkpoint of format {CHECKPOINT_FORMAT}, got {type(state).__name__} without it"
         )
+    need = {"config": dict, "models": dict, "step": int}
+    if state.get("kind") == "training":
+        need.update(optimisers=dict, rng=dict)
+    bad = [k for k, kind in need.items() if not isinstance(state.get(k), kind)]
+    if bad:
+        raise ModelError(f"{path}: a damaged checkpoint: no valid {', '.join(bad)}")
     return state
+
+
+def load_weights(module: nn.Module, weights: Any, source: str) -> None:
+    """Load a state dict into `module` once it is checked against the module's own: the same
+    keys, the same shapes, finite values (ModelError naming what differs, on one line), so a
+    checkpoint whose weights do not fit its config is refused before any is copied."""
+    if weights is None:
+        raise ModelError(f"{source}: no weights stored")
+    if not isinstance(weights, dict) or not all(
+        isinstance(v, torch.Tensor) for v in weights.values()
+    ):
+        raise ModelError(f"{source}: expected a mapping of tensors, got {type(weights).__name__}")
+    expected = module.state_dict()
+    missing = [k for k in expected if k not in weights]
+    unexpected = [k for k in weights if k not in expected]
+    shapes = [
+        f"{k}: {list(weights[k].shape)} stored, {list(v.shape)} expected"
+        for k, v in expected.items()
+        if k in weights and weights[k].shape != v.shape
+    ]
+    non_finite = [
+        k for k, v in weights.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())
+    ]
+    problems = [
+        f"{len(found)} {what} (first {found[0]})"
+        for what, found in (
+            ("missing", missing),
+            ("unexpected", unexpected),
+            ("of another shape", shapes),
+            ("not finite", non_finite),
+        )
+        if found
+    ]
+    if problems:
+        raise ModelError(f"{source}: its weights do not fit its config: {'; '.join(problems)}")
+    module.load_state_dict(weights)
+
+
+def read_run_json(path: Path) -> dict[str, Any]:
+    """A JSON file a run wrote (config.json, teacher.json) as a mapping; ModelError naming it
+    when it is not one (a damaged or hand-edited file)."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ModelError(f"{path}: not readable JSON ({' '.join(str(err).split())})") from None
+    if not isinstance(data, dict):
+        raise ModelError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    return data
 
 
 def stored_config(data: Any, source: str) -> TrainConfig:
@@ -210,9 +265,13 @@ def resume_checkpoint(
             "with the run's own config.json (only the machine's settings may change: "
             f"{', '.join(sorted(RESUME_FREE_KEYS))})"
         )
-    models.load_state_dict(state["models"])
-    opts.load_state_dict(state["optimisers"])
-    _set_rng_state(state["rng"], device)
+    load_weights(models, state["models"], str(path))
+    try:
+        opts.load_state_dict(state["optimisers"])
+        _set_rng_state(state["rng"], device)
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
+        msg = " ".join(str(err).split())[:200]
+        raise ModelError(f"{path}: its optimiser or RNG state does not fit ({msg})") from None
     return int(state["step"])
 
 
@@ -248,15 +307,13 @@ def start_run(
     recorded = out_dir / "teacher.json"
     if teacher_from is None and resume and recorded.is_file():
         # Killed before its first checkpoint: start again from the same teacher.
-        teacher_from = json.loads(recorded.read_text())["source"]
+        teacher_from = read_run_json(recorded).get("source")
+        if not isinstance(teacher_from, str):
+            raise ModelError(f"{recorded}: expected the teacher's checkpoint as 'source'")
     if teacher_from is None:
         return RunStart(0, None)
     teacher, pose, src_step = load_teacher(teacher_from, cfg, device)
-    try:
-        models.teacher.load_state_dict(teacher)
-        models.pose.load_state_dict(pose)
-    except RuntimeError as err:  # the same config, so only a damaged file gets here
-        msg = " ".join(str(err).split())[:300]
-        raise ModelError(f"{teacher_from}: its weights do not fit the config ({msg})") from None
+    load_weights(models.teacher, teacher, f"{teacher_from}: teacher")
+    load_weights(models.pose, pose, f"{teacher_from}: pose network")
     record = {"source": str(Path(teacher_from).resolve()), "step": src_step}
     return RunStart(cfg.optim.teacher_steps, record)

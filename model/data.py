@@ -22,6 +22,7 @@ import torch
 
 from dataset.store import DatasetReader
 from model.errors import ModelError
+from rig.errors import LeadError
 
 
 class SampleOrigin(Protocol):
@@ -326,6 +327,19 @@ def make_loader(
         # or a resumed run's dropout and augmentation draws would shift by one.
         generator=torch.Generator().manual_seed(0),
     )
+
+
+def worker_errors(loader: torch.utils.data.DataLoader) -> Iterator[Batch]:
+    """The loader's batches; a package error raised in a loader worker comes out with its own
+    message (torch re-raises it with the worker's traceback as the message)."""
+    try:
+        yield from loader
+    except LeadError as err:
+        text = str(err)
+        if "Original Traceback" not in text:
+            raise
+        last = text.rstrip().splitlines()[-1]
+        raise type(err)(last.split(": ", 1)[1] if ": " in last else last) from None
 
 
 class SubsetSource:

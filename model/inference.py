@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import torch
 
-from model.checkpoints import load_state, stored_config
+from model.checkpoints import load_state, load_weights, stored_config
 from model.config import TrainConfig
 from model.data import resize_image, resize_sparse_depth
 from model.distributed import use_cuda
@@ -66,10 +66,10 @@ def load_checkpoint(path: Path | str, device: str = "cpu") -> LoadedModel:
     models = LeadModels(cfg)
     weights = state["models"]
     if state.get("kind") == "training":  # a full LeadModels state dict
-        models.load_state_dict(weights)
+        load_weights(models, weights, str(path))
     else:
         for name in ("teacher", "pose", "generator"):
-            getattr(models, name).load_state_dict(weights[name])
+            load_weights(getattr(models, name), weights.get(name), f"{path}: {name}")
     models.to(dev).eval()
     return LoadedModel(cfg, models.teacher, models.generator, models.pose, dev, int(state["step"]))
 

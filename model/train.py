@@ -20,6 +20,7 @@ Devices: CPU by default (`device: auto` takes CUDA when present, with bf16/fp16 
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -37,12 +38,20 @@ from model.checkpoints import (
     start_run,
 )
 from model.config import TrainConfig
-from model.data import Batch, FrameDataset, SampleSource, StepBatches, make_loader, with_neighbours
+from model.data import (
+    Batch,
+    FrameDataset,
+    SampleSource,
+    StepBatches,
+    make_loader,
+    with_neighbours,
+    worker_errors,
+)
 from model.distributed import Dist, autocast, end_distributed, setup_distributed
 from model.networks import LeadModels, start_generator
 from model.objectives import discriminator_losses, generator_losses, teacher_losses
 from model.optimisers import Optimisers, optimiser_step, set_lr
-from rig.files import atomic_write
+from rig.files import NewEntries, OutputError, atomic_write
 
 
 @dataclass(frozen=True)
@@ -56,20 +65,32 @@ class StepReport:
 
 
 class LossLog:
-    """losses.jsonl always; TensorBoard too when the tensorboard package is installed."""
+    """losses.jsonl always; TensorBoard too when the tensorboard package is installed.
 
-    def __init__(self, out_dir: Path) -> None:
+    `start`: the step a resumed run continues from. The steps a killed run logged after its
+    last checkpoint are logged again by the resumed one, so they are dropped first (from
+    losses.jsonl; TensorBoard purges them itself)."""
+
+    def __init__(self, out_dir: Path, start: int = 0) -> None:
         self.path = Path(out_dir) / "losses.jsonl"
+        if start > 0 and self.path.is_file():
+            kept = [line for line in self.path.read_text().splitlines(keepends=True)
+                    if _logged_step(line) <= start]  # fmt: skip
+            atomic_write(self.path, "".join(kept).encode(), fsync=False)
         try:
             from torch.utils.tensorboard import SummaryWriter
         except ImportError:  # tensorboard is an optional dependency
             self.tb = None
         else:
-            self.tb = SummaryWriter(str(Path(out_dir) / "tensorboard"))
+            purge = {"purge_step": start + 1} if start > 0 else {}
+            self.tb = SummaryWriter(str(Path(out_dir) / "tensorboard"), **purge)
 
     def log(self, phase: str, step: int, losses: dict[str, float]) -> None:
-        with self.path.open("a") as f:
-            f.write(json.dumps({"phase": phase, "step": step, **losses}) + "\n")
+        try:
+            with self.path.open("a") as f:
+                f.write(json.dumps({"phase": phase, "step": step, **losses}) + "\n")
+        except OSError as err:
+            raise OutputError.of(self.path, err) from err
         if self.tb is not None:
             for k, v in losses.items():
                 self.tb.add_scalar(f"{phase}/{k}", v, step)
@@ -77,6 +98,14 @@ class LossLog:
     def close(self) -> None:
         if self.tb is not None:
             self.tb.close()
+
+
+def _logged_step(line: str) -> float:
+    """The step of a losses.jsonl line; infinity for a line that is not one (a torn tail)."""
+    try:
+        return int(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+        return float("inf")
 
 
 def train(
@@ -101,38 +130,63 @@ def train(
     """
     out_dir = Path(out_dir)
     dist = setup_distributed(cfg.device)
-    seed_torch(cfg)
-    models = LeadModels(cfg).to(dist.device)
-    opts = Optimisers(models, cfg, dist.device)
-    start = start_run(out_dir, models, opts, cfg, dist.device, resume, teacher_from)
-    if dist.rank == 0:
-        write_run_files(out_dir, cfg, start.teacher_record)
-    total = cfg.optim.teacher_steps + cfg.optim.generator_steps
-    end = total if stop_after is None else min(total, stop_after)
-    batches = training_batches(cfg, source, start.step, end, dist)
-    log = LossLog(out_dir) if dist.rank == 0 else None
+    # A run refused before its first checkpoint (a bad sample, a full disk) leaves out_dir as
+    # it found it; from the first checkpoint on, its files are kept for --resume.
+    guard = NewEntries(out_dir) if dist.rank == 0 else None
+    log: LossLog | None = None
     try:
-        step = start.step
-        for batch in batches:
-            if step == cfg.optim.teacher_steps:
-                start_generator(models)
-            phase, losses = train_step(
-                models, opts, batch.to(dist.device, non_blocking=True), cfg, dist, step
-            )
-            step += 1
-            if log is not None and (step % cfg.log_every == 0 or step == end):
-                log.log(phase, step, losses)
-            if dist.rank == 0 and (step % cfg.checkpoint_every == 0 or step == end):
-                save_checkpoint(out_dir, models, opts, cfg, step, dist.device)
-            if callback is not None and dist.rank == 0:
-                callback(StepReport(phase, step, total, losses))
-        if step < total:
-            return latest_checkpoint(out_dir) or out_dir
-        return write_model(out_dir, models, cfg, step, dist)
+        with guard or contextlib.nullcontext():
+            seed_torch(cfg)
+            models = LeadModels(cfg).to(dist.device)
+            opts = Optimisers(models, cfg, dist.device)
+            start = start_run(out_dir, models, opts, cfg, dist.device, resume, teacher_from)
+            if dist.rank == 0:
+                write_run_files(out_dir, cfg, start.teacher_record)
+                log = LossLog(out_dir, start.step if resume else 0)
+            return _train_loop(cfg, source, out_dir, models, opts, start.step, stop_after,
+                               callback, dist, log, guard)  # fmt: skip
     finally:
         if log is not None:
             log.close()
         end_distributed(dist)
+
+
+def _train_loop(
+    cfg: TrainConfig,
+    source: SampleSource,
+    out_dir: Path,
+    models: LeadModels,
+    opts: Optimisers,
+    start: int,
+    stop_after: int | None,
+    callback: Callable[[StepReport], None] | None,
+    dist: Dist,
+    log: LossLog | None,
+    guard: NewEntries | None,
+) -> Path:
+    """The steps start .. end of `train` (checkpoints, the loss log, model.pt at the end)."""
+    total = cfg.optim.teacher_steps + cfg.optim.generator_steps
+    end = total if stop_after is None else min(total, stop_after)
+    batches = training_batches(cfg, source, start, end, dist)
+    step = start
+    for batch in worker_errors(batches):
+        if step == cfg.optim.teacher_steps:
+            start_generator(models)
+        phase, losses = train_step(
+            models, opts, batch.to(dist.device, non_blocking=True), cfg, dist, step
+        )
+        step += 1
+        if log is not None and (step % cfg.log_every == 0 or step == end):
+            log.log(phase, step, losses)
+        if dist.rank == 0 and (step % cfg.checkpoint_every == 0 or step == end):
+            save_checkpoint(out_dir, models, opts, cfg, step, dist.device)
+            if guard is not None:
+                guard.keep()
+        if callback is not None and dist.rank == 0:
+            callback(StepReport(phase, step, total, losses))
+    if step < total:
+        return latest_checkpoint(out_dir) or out_dir
+    return write_model(out_dir, models, cfg, step, dist)
 
 
 def seed_torch(cfg: TrainConfig) -> None:

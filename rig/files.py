@@ -5,6 +5,7 @@ a failed or interrupted write leaves the target as it was.
     with OutputFile(path) as out: out.file.write(...)     a file written in pieces
     atomic_write(path, data)                              a file written at once
     with OutputFolder(path) as tmp: ...                   a folder filled, then swapped in
+    with NewEntries(folder) as guard: ...                 a refused run leaves `folder` as found
 
 Temporaries are named `.<name>.tmp-<pid>`; `remove_stale_temporaries` sweeps the ones a killed
 writer left behind.
@@ -25,7 +26,18 @@ TEMP_MARK = ".tmp-"
 
 class OutputError(RigError, OSError):
     """An output that cannot be written (missing folder, a file where a folder should be, no
-    permission, a full disk). Also an OSError, for callers that catch those."""
+    permission, a full disk). Also an OSError with the cause's `errno` and the target as
+    `filename`, for callers that catch those (the shell tells a full disk from a bad path)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+    @classmethod
+    def of(cls, path: str | os.PathLike, err: OSError) -> OutputError:
+        """The OutputError of a failed write of `path`."""
+        out = cls(f"cannot write {path}: {err.strerror or err}")
+        out.errno, out.strerror, out.filename = err.errno, err.strerror, str(path)
+        return out
 
 
 def temp_path(path: str | os.PathLike) -> Path:
@@ -34,16 +46,14 @@ def temp_path(path: str | os.PathLike) -> Path:
     return p.with_name(f".{p.name}{TEMP_MARK}{os.getpid()}")
 
 
-def _output_error(path: Path, err: OSError) -> OutputError:
-    return OutputError(f"cannot write {path}: {err.strerror or err}")
-
-
 class OutputFile:
     """A file written under a temporary name in the target's folder and renamed at the end.
 
     Usage: `with OutputFile(path) as out: out.file.write(...)`. On a clean exit the temporary
     file replaces `path`; on an exception (or `discard()`) it is removed. `fsync` flushes the
     data to the disk before the rename (a power cut then leaves the old file or the new one).
+    An OSError of the block without a file name (a failed write to `file`: a full disk, a
+    read-only one) comes out as an `OutputError` naming `path`.
     """
 
     def __init__(self, path: str | os.PathLike, *, fsync: bool = False) -> None:
@@ -54,7 +64,7 @@ class OutputFile:
             self.file = open(self.temp_path, "wb")  # noqa: SIM115 - closed in commit/discard
         except OSError as err:
             # Name the path the caller asked for, not the temporary name.
-            raise _output_error(self.path, err) from err
+            raise OutputError.of(self.path, err) from err
         self.done = False
 
     def commit(self) -> None:
@@ -69,7 +79,7 @@ class OutputFile:
             os.replace(self.temp_path, self.path)
         except OSError as err:
             self._remove()
-            raise _output_error(self.path, err) from err
+            raise OutputError.of(self.path, err) from err
         except BaseException:
             self._remove()
             raise
@@ -89,11 +99,15 @@ class OutputFile:
     def __enter__(self) -> OutputFile:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, *_: object
+    ) -> None:
         if exc_type is None:
             self.commit()
-        else:
-            self.discard()
+            return
+        self.discard()
+        if isinstance(exc, OSError) and not isinstance(exc, OutputError) and not exc.filename:
+            raise OutputError.of(self.path, exc) from exc
 
 
 def atomic_write(path: str | os.PathLike, data: bytes, *, fsync: bool = True) -> Path:
@@ -103,13 +117,46 @@ def atomic_write(path: str | os.PathLike, data: bytes, *, fsync: bool = True) ->
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise _output_error(path, err) from err
+        raise OutputError.of(path, err) from err
     with OutputFile(path, fsync=fsync) as out:
-        try:
-            out.file.write(data)
-        except OSError as err:
-            raise _output_error(path, err) from err
+        out.file.write(data)
     return path
+
+
+class NewEntries:
+    """Leaves `folder` as it was found when the block fails: on an Exception the entries
+    created in it since the start (and the folder itself, if the block created it) are
+    removed. `keep()` ends the guard once the outputs are worth keeping (a run that can be
+    resumed). A Ctrl-C (KeyboardInterrupt) keeps them: an interrupted run resumes.
+    Entries that were there before are left alone, changed or not."""
+
+    def __init__(self, folder: str | os.PathLike) -> None:
+        self.folder = Path(folder)
+        self.existed = self.folder.is_dir()
+        self.before = set(os.listdir(self.folder)) if self.existed else set()
+        self.active = True
+
+    def keep(self) -> None:
+        self.active = False
+
+    def __enter__(self) -> NewEntries:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, *_: object
+    ) -> None:
+        if exc_type is None or not self.active or not issubclass(exc_type, Exception):
+            return
+        if not self.existed:
+            shutil.rmtree(self.folder, ignore_errors=True)
+            return
+        with contextlib.suppress(OSError):
+            for name in set(os.listdir(self.folder)) - self.before:
+                entry = self.folder / name
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry, ignore_errors=True)
+                else:
+                    entry.unlink(missing_ok=True)
 
 
 def remove_stale_temporaries(root: str | os.PathLike) -> int:
@@ -139,7 +186,7 @@ class OutputFolder:
         try:
             self.temp_path.mkdir()
         except OSError as err:
-            raise _output_error(self.path, err) from err
+            raise OutputError.of(self.path, err) from err
         return self.temp_path
 
     def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
@@ -150,7 +197,7 @@ class OutputFolder:
             replace_folder(self.temp_path, self.path)
         except OSError as err:
             shutil.rmtree(self.temp_path, ignore_errors=True)
-            raise _output_error(self.path, err) from err
+            raise OutputError.of(self.path, err) from err
 
 
 def replace_folder(new: Path, dest: Path) -> None:

@@ -556,3 +556,48 @@ def write(tmp_path: Path, name: str, data: bytes) -> Path:
     path = tmp_path / name
     path.write_bytes(data)
     return path
+
+
+# --- small disks -----------------------------------------------------------------------------
+
+
+class SmallDisk:
+    """A tmpfs of `size` bytes mounted at `path` (root and CAP_SYS_ADMIN needed): a full disk
+    on demand. `resize` remounts it (its files stay); `read_only` remounts it read-only."""
+
+    def __init__(self, path: Path, size: int) -> None:
+        self.path = path
+        path.mkdir(parents=True, exist_ok=True)
+        self._mount(["-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)])
+
+    def _mount(self, args: list[str]) -> None:
+        import subprocess
+
+        done = subprocess.run(["mount", *args], capture_output=True, text=True)
+        if done.returncode != 0:
+            raise OSError(done.stderr.strip() or f"mount exited with {done.returncode}")
+
+    def resize(self, size: int) -> None:
+        self._mount(["-o", f"remount,size={size}", str(self.path)])
+
+    def read_only(self) -> None:
+        self._mount(["-o", "remount,ro", str(self.path)])
+
+    def unmount(self) -> None:
+        import subprocess
+
+        subprocess.run(["umount", "-l", str(self.path)], capture_output=True)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 64 KiB tmpfs under tmp_path (`SmallDisk`); the test is skipped, with the reason, where
+    this machine does not let the tests mount one (not root, a container without the right)."""
+    try:
+        disk = SmallDisk(tmp_path / "disk", 64 * 1024)
+    except OSError as err:
+        pytest.skip(f"cannot mount a tmpfs for a full-disk test: {err}")
+    try:
+        yield disk
+    finally:
+        disk.unmount()

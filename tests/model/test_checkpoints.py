@@ -4,12 +4,15 @@ only from a finished teacher phase of the same teacher settings."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
-from model.checkpoints import latest_checkpoint, load_state, load_teacher
+from model.checkpoints import latest_checkpoint, load_state, load_teacher, model_state
 from model.errors import ModelError
 from model.inference import load_checkpoint
+from model.networks import LeadModels
 from model.train import train
 from tests.model.helpers import micro_config, old_layout, same_weights
 from tests.model.synthetic import SynthSource
@@ -26,6 +29,62 @@ def test_load_state_rejects_foreign_and_corrupt_files(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ModelError, match="not a loadable checkpoint"):
         load_state(tmp_path / "bad.pt")
+
+
+def _damaged(state: dict, damage: str) -> dict:
+    """A copy of a model.pt state with one kind of damage."""
+    out = {**state, "config": json.loads(json.dumps(state["config"]))}
+    out["models"] = {k: dict(v) for k, v in state["models"].items()}
+    teacher = out["models"]["teacher"]
+    first = next(iter(teacher))
+    if damage == "another config":
+        out["config"]["model"]["encoder_width"] *= 2
+    elif damage == "a key missing":
+        del teacher[first]
+    elif damage == "a foreign key":
+        teacher["extra.weight"] = torch.zeros(1)
+    elif damage == "no generator":
+        del out["models"]["generator"]
+    elif damage == "NaN weights":
+        teacher[first] = torch.full_like(teacher[first], float("nan"))
+    elif damage == "no config":
+        del out["config"]
+    elif damage == "models not a mapping":
+        out["models"] = "teacher"
+    return out
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        ("another config", r"teacher: its weights do not fit its config: \d+ of another shape "
+                           r"\(first encoder\.conv1\.weight: \[8, 8, 7, 7\] stored, \[16,"),
+        ("a key missing", r"teacher: .* 1 missing \(first "),
+        ("a foreign key", r"teacher: .* 1 unexpected \(first extra\.weight\)"),
+        ("no generator", r"generator: no weights stored"),
+        ("NaN weights", r"teacher: .* 1 not finite"),
+        ("no config", r"a damaged checkpoint: no valid config"),
+        ("models not a mapping", r"a damaged checkpoint: no valid models"),
+    ],
+)  # fmt: skip
+def test_weights_are_checked_against_their_config_before_loading(tmp_path, damage, message):
+    cfg = micro_config()
+    state = model_state(LeadModels(cfg), cfg, 7)
+    torch.save(_damaged(state, damage), tmp_path / "model.pt")
+    with pytest.raises(ModelError, match=message) as err:
+        load_checkpoint(tmp_path / "model.pt")
+    assert "\n" not in str(err.value)
+
+
+def test_a_training_checkpoint_with_a_foreign_optimiser_state_is_refused(tmp_path):
+    cfg = micro_config(teacher_steps=3, generator_steps=0)
+    train(cfg, SynthSource([0], frames=2), tmp_path / "run", stop_after=2)
+    ck = latest_checkpoint(tmp_path / "run")
+    state = torch.load(ck, weights_only=True)
+    state["optimisers"] = {"teacher": {"state": {}, "param_groups": []}}
+    torch.save(state, ck)
+    with pytest.raises(ModelError, match=r"step_0000002\.pt: its optimiser or RNG state does not"):
+        train(cfg, SynthSource([0], frames=2), tmp_path / "run", resume=True)
 
 
 def test_a_run_saved_before_a_setting_existed_resumes_at_its_default(tmp_path):

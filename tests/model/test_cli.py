@@ -60,7 +60,8 @@ def test_train_from_a_teacher_of_an_unknown_config_is_one_line(ds, tmp_path, cap
 
     old = tmp_path / "old.pt"
     cfg = {"model": {"no_such_key": 1.0}}
-    torch.save({"format": CHECKPOINT_FORMAT, "kind": "model", "config": cfg, "models": {}}, old)
+    state = {"format": CHECKPOINT_FORMAT, "kind": "model", "config": cfg, "models": {}, "step": 0}
+    torch.save(state, old)
     argv = [str(ds), "--out", str(tmp_path / "run"), "--from-teacher", str(old)]
     assert cli.train_main(argv) == 2
     err = capsys.readouterr().err.strip()

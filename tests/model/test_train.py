@@ -50,8 +50,15 @@ def test_stop_and_resume_in_process_equals_one_run(tmp_path):
     cfg = micro_config(teacher_steps=3, generator_steps=3)
     one = train(cfg, SynthSource([0], frames=2), tmp_path / "one")
     train(cfg, SynthSource([0], frames=2), tmp_path / "two", stop_after=4)
+    # As if killed after logging steps 3 and 4 but before checkpointing step 4: the resumed
+    # run does them again, and its loss log holds each step once, as one run's does.
+    (tmp_path / "two" / "checkpoints" / "step_0000004.pt").unlink()
+    assert load_state(latest_checkpoint(tmp_path / "two"))["step"] == 2
     two = train(cfg, SynthSource([0], frames=2), tmp_path / "two", resume=True)
     same_weights(one, two)
+    logged = (tmp_path / "two" / "losses.jsonl").read_text()
+    assert [json.loads(line)["step"] for line in logged.splitlines()] == [1, 2, 3, 4, 5, 6]
+    assert logged == (tmp_path / "one" / "losses.jsonl").read_text()
     with pytest.raises(ModelError, match=r"different config: optim.generator_steps \(3 there"):
         train(
             micro_config(teacher_steps=3, generator_steps=4),
