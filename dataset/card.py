@@ -188,12 +188,14 @@ def write_card(
             cells.append(f"{np.mean(c):.1%} / {np.min(c):.1%} / {np.max(c):.1%}" if c else "-")
         lines.append(f"| {split} | {len(cover['partial'])} | {cells[0]} | {cells[1]} |")
     lines += ["", "## Depth histograms (share of valid pixels per log-spaced bin)", ""]
+    written: set[str] = set()  # the pictures of this card, relative to DS
     for split, (hist, _) in figs.items():
         named = {f"{split} {k}": v for k, v in hist.items() if v.sum()}
         if not named:
             continue
         rel = f"{CARD_DIR}/histogram_{split}.png"
         _write_png(ds / rel, histogram_picture(named))
+        written.add(rel)
         lines += [f"![{split} depth histogram]({rel})", ""]
     shown = _spread([r for r in records if r.gt is not None] or list(records), pictures)
     if shown:
@@ -207,7 +209,13 @@ def write_card(
                 lines += [f"({r.id}: cannot be shown: {err})", ""]
                 continue
             _write_png(ds / rel, picture)
+            written.add(rel)
             lines += [f"![{r.id}]({rel})", ""]
     path = ds / CARD_FILE
     atomic_write(path, ("\n".join(lines) + "\n").encode("utf-8"))
+    # The pictures of an earlier card (a build that failed some samples) go: a resumed build's
+    # card is a clean build's.
+    for old in (ds / CARD_DIR).glob("*.png"):
+        if f"{CARD_DIR}/{old.name}" not in written:
+            old.unlink(missing_ok=True)
     return path

@@ -37,7 +37,9 @@ from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, ValidationE
 
 from dataset.errors import DatasetError
 from rig.camera import Intrinsics
+from rig.errors import CameraError
 from rig.files import atomic_write
+from rig.frames import MAX_IMAGE_PIXELS, decode_image
 from rig.settings import validation_message
 
 FORMAT_NAME = "lead-dataset"
@@ -92,21 +94,49 @@ def write_depth(path: str | os.PathLike, depth: np.ndarray, *, fsync: bool = Tru
 
 
 def read_depth(path: str | os.PathLike) -> np.ndarray:
-    """Read a depth TIFF -> (H, W) float32 metres, 0 = invalid."""
+    """Read a depth TIFF -> (H, W) float32 metres, 0 = invalid. StoreError naming the file when
+    it is not one, declares more than it can hold (checked before decoding), or holds a value
+    that is not finite or is negative."""
     path = Path(path)
     try:
-        d = tifffile.imread(path)
+        with tifffile.TiffFile(path) as tif:
+            page = tif.pages.first
+            _check_declared_depth(path, page.shape, page.dtype, int(page.compression))
+            d = page.asarray()
     except FileNotFoundError:
         raise StoreError(f"{path}: no such depth file") from None
+    except StoreError:
+        raise
     except Exception as err:  # tifffile raises many kinds on corrupt files
-        raise StoreError(f"{path}: not a readable TIFF depth map ({err})") from err
+        raise StoreError(f"{path}: not a readable TIFF depth map ({_one_line(err)})") from err
     if d.size == 0:
         raise StoreError(f"{path}: not a readable TIFF depth map (no image data)")
     if d.ndim != 2 or d.dtype != np.float32:
         raise StoreError(
             f"{path}: expected a single-channel float32 depth map, got {d.dtype} {d.shape}"
         )
-    return d
+    return _check_depth(d, str(path))
+
+
+def _check_declared_depth(path: Path, shape, dtype, compression: int) -> None:
+    """The page's declared size against the image maximum and what the file can hold."""
+    pixels = int(np.prod(shape, dtype=np.int64))
+    if pixels > MAX_IMAGE_PIXELS:
+        raise StoreError(
+            f"{path}: the header declares {pixels:,} pixels, more than the "
+            f"{MAX_IMAGE_PIXELS:,} a depth map may have"
+        )
+    ratio = {1: 1, 8: 1032, 32946: 1032}.get(compression)  # none, deflate: the most they expand
+    have = path.stat().st_size
+    if ratio is not None and pixels * np.dtype(dtype).itemsize > ratio * have:
+        raise StoreError(
+            f"{path}: the header declares {shape} {dtype} pixels, more than its {have:,} bytes "
+            "can hold (truncated?)"
+        )
+
+
+def _one_line(err: Exception) -> str:
+    return " ".join(str(err).split())[:300] or type(err).__name__
 
 
 def write_kitti_png(
@@ -137,9 +167,7 @@ def write_kitti_png(
 def read_kitti_png(path: str | os.PathLike) -> np.ndarray:
     """Read a KITTI 16-bit depth PNG -> (H, W) float32 metres (value / 256), 0 = invalid."""
     path = Path(path)
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise StoreError(f"{path}: not a readable PNG")
+    raw = _decoded(path, cv2.IMREAD_UNCHANGED)
     if raw.ndim != 2 or raw.dtype != np.uint16:
         raise StoreError(
             f"{path}: expected a single-channel 16-bit PNG, got {raw.dtype} {raw.shape}"
@@ -168,10 +196,20 @@ def encode_png(rgb: np.ndarray) -> bytes:
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """A stored image -> (H, W, 3) uint8 RGB."""
     path = Path(path)
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise StoreError(f"{path}: not a readable image")
+    img = _decoded(path, cv2.IMREAD_COLOR)
+    if img.ndim != 3:
+        raise StoreError(f"{path}: not a readable image (decoded to {img.shape})")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _decoded(path: Path, flags: int) -> np.ndarray:
+    """An image file decoded by OpenCV, its header checked first (`rig.frames.decode_image`)."""
+    try:
+        return decode_image(path.read_bytes(), path, flags)
+    except FileNotFoundError:
+        raise StoreError(f"{path}: no such image file") from None
+    except CameraError as err:
+        raise StoreError(str(err)) from None
 
 
 # --- the manifest ------------------------------------------------------------------------------
@@ -353,15 +391,25 @@ class ManifestWriter:
         self.close()
 
 
+def check_dataset_folder(ds: str | os.PathLike) -> None:
+    """StoreError unless `ds` is a dataset folder, an empty folder or absent (what
+    `init_dataset` accepts); writes nothing."""
+    ds = Path(ds)
+    if (ds / HEADER_FILE).exists():
+        check_header(ds)
+    elif ds.exists() and not ds.is_dir():
+        raise StoreError(f"{ds}: exists and is not a folder")
+    elif ds.exists() and any(p for p in ds.iterdir() if not p.name.startswith(".")):
+        raise StoreError(f"{ds}: exists, is not empty and is not a dataset folder")
+
+
 def init_dataset(ds: str | os.PathLike) -> Path:
     """Create (or check) a dataset folder: its header file says which format it holds."""
     ds = Path(ds)
     header = ds / HEADER_FILE
+    check_dataset_folder(ds)
     if header.exists():
-        check_header(ds)
         return ds
-    if ds.exists() and any(p for p in ds.iterdir() if not p.name.startswith(".")):
-        raise StoreError(f"{ds}: exists, is not empty and is not a dataset folder")
     payload = {"format": FORMAT_NAME, "version": FORMAT_VERSION}
     atomic_write(header, (json.dumps(payload) + "\n").encode())
     return ds
@@ -455,6 +503,16 @@ class DatasetReader:
             (r for r in records if wanted is None or r.split in wanted), key=lambda r: r.id
         )
         self._index = {r.id: i for i, r in enumerate(self.records)}
+        self._real_root = self.root.resolve()
+
+    def path(self, rel: str) -> Path:
+        """A file of the dataset (`rel` from a manifest line); StoreError when it leads outside
+        the dataset folder, symlinks followed."""
+        p = self.root / rel
+        real = p.resolve()
+        if not real.is_relative_to(self._real_root):
+            raise StoreError(f"{p}: leads outside the dataset (to {real})")
+        return p
 
     def __len__(self) -> int:
         return len(self.records)
@@ -479,8 +537,8 @@ class DatasetReader:
             raise IndexError(f"sample {i} out of range for {n} samples")
         rec = self.records[i % n]
         img = self._image(rec.image)
-        partial = read_depth(self.root / rec.partial_depth)
-        gt = None if rec.gt is None else read_depth(self.root / rec.gt)
+        partial = read_depth(self.path(rec.partial_depth))
+        gt = None if rec.gt is None else read_depth(self.path(rec.gt))
         for what, m in (("partial depth", partial), ("ground truth", gt)):
             if m is not None and m.shape != img.shape[:2]:
                 raise StoreError(f"{rec.id}: {what} is {m.shape}, the image {img.shape[:2]}")
@@ -497,7 +555,7 @@ class DatasetReader:
         )
 
     def _image(self, rel: str) -> np.ndarray:
-        return read_image(self.root / rel)
+        return read_image(self.path(rel))
 
 
 def export_kitti(
@@ -514,11 +572,11 @@ def export_kitti(
         for kind, rel in (("partial", rec.partial_depth), ("gt", rec.gt)):
             if rel is None:
                 continue
-            depth = read_depth(reader.root / rel)
+            depth = read_depth(reader.path(rel))
             counts["clipped_pixels"] += write_kitti_png(
                 base / kind / f"{rec.id}.png", depth, clip=clip
             )
             counts["maps"] += 1
-        atomic_write(base / "image" / f"{rec.id}.png", (reader.root / rec.image).read_bytes())
+        atomic_write(base / "image" / f"{rec.id}.png", reader.path(rec.image).read_bytes())
         counts["samples"] += 1
     return counts

@@ -94,16 +94,34 @@ def _read_las(path: Path, scan_index: int) -> TlsScan:
     import laspy
 
     _single_scan(path, scan_index)
+    # Read in chunks: laspy.read allocates the header's point count up front, which a damaged
+    # or hostile header sets to anything; chunks grow with the points the file really holds.
+    xyz, intensity = [], []
     try:
-        las = laspy.read(path)
+        with laspy.open(path) as las:
+            declared, size = las.header.point_count, las.header.point_format.size
+            data_bytes = path.stat().st_size - las.header.offset_to_point_data
+            if path.suffix.lower() == ".las" and declared * size > data_bytes:
+                raise ScanFormatError(
+                    f"{path}: header announces {declared:,} points of {size} bytes, the file "
+                    f"holds {max(data_bytes, 0):,} bytes of points"
+                )
+            for chunk in las.chunk_iterator(_LAS_CHUNK):
+                xyz.append(np.stack([chunk.x, chunk.y, chunk.z], axis=1))
+                intensity.append(np.asarray(chunk.intensity))
+    except ScanFormatError:
+        raise
     except Exception as err:  # laspy/lazrs raise ValueError, LaspyException, LazrsError...
         raise ScanFormatError(f"{path}: not a readable LAS/LAZ file ({_one_line(err)})") from None
-    if len(las.points) != las.header.point_count:
-        raise ScanFormatError(
-            f"{path}: header announces {las.header.point_count} points, file holds {len(las.points)}"
-        )
+    got = sum(len(c) for c in xyz)
+    if got != declared:
+        raise ScanFormatError(f"{path}: header announces {declared} points, file holds {got}")
     fmt = "laz" if path.suffix.lower() == ".laz" else "las"
-    return _scan(las.xyz, np.asarray(las.intensity), path, fmt)
+    points = np.concatenate(xyz) if xyz else np.empty((0, 3))
+    return _scan(points, np.concatenate(intensity) if intensity else None, path, fmt)
+
+
+_LAS_CHUNK = 2_000_000  # points per read
 
 
 # --- E57 ------------------------------------------------------------------------------------
@@ -429,9 +447,16 @@ def _line_at(data: bytes, pos: int) -> bytes:
 def _parse_table(
     path: Path, body: bytes, ncol: int, count: int | None, delimiter: str
 ) -> np.ndarray:
-    """Parse ASCII rows of `ncol` numbers (numpy's C parser: vectorised); check `count`."""
+    """Parse ASCII rows of `ncol` numbers (numpy's C parser: vectorised); check `count`, which
+    a header declares, against the bytes first: the parser allocates `count` rows up front."""
     if not body.strip():
         raise ScanFormatError(f"{path}: no point rows after the header")
+    most = (len(body) + 1) // (2 * ncol)  # a row is at least ncol one-digit numbers, separated
+    if count is not None and count > most:
+        raise ScanFormatError(
+            f"{path}: the header announces {count:,} points, the {len(body):,} bytes of rows "
+            f"hold at most {most:,}"
+        )
     text = io.StringIO(body.decode("ascii", errors="replace"))
     try:
         table = np.loadtxt(

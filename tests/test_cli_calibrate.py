@@ -95,7 +95,8 @@ def test_corrupt_scan_is_an_error_and_writes_nothing(capture, capsys):
     scan.write_bytes(data[: len(data) // 2])
     assert calibrate_main([str(capture)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "ScanPos002.las: not a readable LAS/LAZ file" in err
+    # the point records are counted against the header before any is read
+    assert err.count("\n") == 0 and "ScanPos002.las: header announces 543,942 points" in err
     assert _untouched(capture)
 
 

@@ -78,6 +78,24 @@ def build_dataset(
         raise BuildError("nothing to build: give capture folders and/or a KITTI root")
     cfg = cfg or BuildConfig()
     t0 = time.perf_counter()
+    # Everything that can refuse the inputs runs before the first file is written: a refused
+    # build leaves `out` as it found it.
+    out = Path(out)
+    store.check_dataset_folder(out)
+    done_ids = _done_ids(out)
+    executor = EXECUTORS[cfg.executor](cfg.workers, cfg.in_flight_per_worker, cfg.ray_address)
+    plans: list[Plan] = []
+    if kitti is not None:
+        plans.append(plan_kitti(kitti, cfg))
+    for c in captures:
+        calib = None if calibrations is None else calibrations.get(str(c))
+        plans.append(plan_capture(c, cfg, calib, skip=done_ids.__contains__))
+    planned = {i for p in plans for i in p.ids}
+    if len(planned) != sum(p.total for p in plans):
+        raise BuildError(
+            f"sample id {_first_repeated(plans)!r} comes from two sources (two captures with "
+            "the same folder name?): sample ids must be unique"
+        )
     out = store.init_dataset(out)
     remove_stale_temporaries(out)
     # Views left by a killed build are not trusted: a station's frame files may have changed
@@ -85,19 +103,7 @@ def build_dataset(
     clear_station_cache(out)
     report: BuildCallback = progress or (lambda *a: None)
     with store.ManifestWriter(out) as manifest:
-        done_ids = {r.id for r in store.complete_records(out, store.read_manifest(out))}
-        plans: list[Plan] = []
-        if kitti is not None:
-            plans.append(plan_kitti(kitti, cfg))
-        for c in captures:
-            calib = None if calibrations is None else calibrations.get(str(c))
-            plans.append(plan_capture(c, cfg, calib, skip=done_ids.__contains__))
-        planned = {i for p in plans for i in p.ids}
-        if len(planned) != sum(p.total for p in plans):
-            raise BuildError(
-                f"sample id {_first_repeated(plans)!r} comes from two sources (two captures with "
-                "the same folder name?): sample ids must be unique"
-            )
+        done_ids |= _done_ids(out)  # now under the lock: what another build finished counts
         to_run = planned - done_ids
         total, skipped = len(planned), len(planned) - len(to_run)
 
@@ -107,7 +113,6 @@ def build_dataset(
                     if t.sample_id in to_run:
                         yield t
 
-        executor = EXECUTORS[cfg.executor](cfg.workers, cfg.in_flight_per_worker, cfg.ray_address)
         built, task_s = 0, 0.0
         failures: list[tuple[str, str]] = []
         stats: Stats = {}  # for the card; a few hundred bytes a map, so only so many
@@ -141,6 +146,13 @@ def build_dataset(
         failures=tuple(failures), splits=counts, seconds=time.perf_counter() - t0,
         notes=tuple(n for p in plans for n in p.notes), task_seconds=task_s,
     )  # fmt: skip
+
+
+def _done_ids(out: Path) -> set[str]:
+    """The samples of the manifest in `out` whose files all exist (none without a manifest)."""
+    if not (out / store.MANIFEST_FILE).is_file():
+        return set()
+    return {r.id for r in store.complete_records(out, store.read_manifest(out))}
 
 
 def _first_repeated(plans: Sequence[Plan]) -> str:

@@ -11,6 +11,9 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import select
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -68,14 +71,36 @@ def drain(
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _one_library_thread() -> None:
+def _worker_start(parent_pid: int) -> None:
     """A pool worker's initializer: one OpenCV and one BLAS/OpenMP thread, whatever the
-    environment was when the fork server started (another pool of the process may have)."""
+    environment was when the fork server started (another pool of the process may have), and
+    an end with the build process `parent_pid`."""
     import cv2
     from threadpoolctl import threadpool_limits
 
     cv2.setNumThreads(1)
     threadpool_limits(limits=1)
+    threading.Thread(target=_exit_with, args=(parent_pid,), daemon=True).start()
+
+
+def _exit_with(pid: int) -> None:
+    """Wait for process `pid` to end, then end this one. A build killed outright (SIGKILL, the
+    OOM killer) cannot shut its pool down, and its workers, the fork server and the resource
+    tracker, each holding the others' pipes open, would otherwise run on for ever. Temporary
+    files a worker leaves are swept by the next build."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        os._exit(1)
+    except (AttributeError, OSError):  # no pidfd (not Linux, or an old kernel): poll
+        while True:
+            time.sleep(1.0)
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                os._exit(1)
+    select.select([fd], [], [])  # readable once the process has ended
+    os._exit(1)
 
 
 # What every worker imports: a fork server loads it once, and the workers fork from it.
@@ -137,33 +162,52 @@ class LocalExecutor:
         # OpenMP/BLAS read their thread count from the environment when a worker loads them
         saved = {k: os.environ.get(k) for k in _THREAD_VARS}
         os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))
-        pool = ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=_worker_context(), initializer=_one_library_thread
-        )
+        pools = [self._new_pool()]
+        batch_of: dict[Future[list[TaskResult]], Batch] = {}
 
         def submit(batch: Batch) -> Future[list[TaskResult]]:
-            return pool.submit(run_batch, batch, ds, cfg)
+            try:
+                future = pools[-1].submit(run_batch, batch, ds, cfg)
+            except BrokenProcessPool:  # a worker died: the rest of the build gets a new pool
+                pools.append(self._new_pool())
+                future = pools[-1].submit(run_batch, batch, ds, cfg)
+            batch_of[future] = batch
+            return future
 
         def wait_any(
             pending: list[Future[list[TaskResult]]],
         ) -> tuple[list[Iterable[TaskResult]], list[Future[list[TaskResult]]]]:
             done, rest = wait(pending, return_when=FIRST_COMPLETED)
-            return [f.result() for f in done], list(rest)
+            return [_results(f, batch_of.pop(f)) for f in done], list(rest)
 
         try:
             yield from drain(batches, submit, wait_any, self.workers * self.in_flight)
-        except BrokenProcessPool:
-            raise BuildError(
-                "a worker process died (killed, out of memory, or the main script lacks the "
-                "`if __name__ == '__main__':` guard that spawned workers need)"
-            ) from None
         finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+            for pool in pools:
+                pool.shutdown(wait=True, cancel_futures=True)
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=_worker_context(),
+            initializer=_worker_start,
+            initargs=(os.getpid(),),
+        )
+
+
+def _results(future: Future[list[TaskResult]], batch: Batch) -> list[TaskResult]:
+    """A finished batch's results; when its worker died (killed, out of memory), each of its
+    samples failed, to be tried again by a rerun: the build goes on."""
+    try:
+        return future.result()
+    except BrokenProcessPool:
+        died = "the worker process died (killed, out of memory?) while building this sample"
+        return [TaskResult(t.sample_id, None, died, 0.0) for t in batch]
 
 
 class RayExecutor:

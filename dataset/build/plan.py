@@ -210,6 +210,10 @@ def plan_capture(
     else:
         (intr, T_cl), entries, accepted = calib.camera(), calib.stations, calib.accepted_stations()
     raw_intr = intr
+    where = "rig.yaml's camera.intrinsics are" if calib is None else f"{CALIBRATION_FILE} is"
+    frames.check_size((raw_intr.width, raw_intr.height), f"{where} for")
+    with open_recording(cap.lidar_recording):
+        pass  # a recording that does not open is refused before the build writes anything
     if cfg.undistort and intr.dist:
         intr = undistorted_intrinsics(raw_intr)
     offset = int(cap.rig.camera.time_offset_ns)

@@ -1,7 +1,7 @@
 """The task of one sample, run by any executor (`run_task`): the sample's images stored as PNG
 (undistorted to pinhole when the build says so), its partial depth and ground truth rendered,
 and its manifest record returned. A task writes its files under temporary names and renames
-them; bad input becomes the result's error, never an exception, so the build goes on.
+them; any failure becomes the result's error, never an exception, so the build goes on.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from dataset.errors import BuildError
 from dataset.render import render_partial_depth
 from rig.camera import Intrinsics, undistort_image
 from rig.errors import LeadError
-from rig.files import atomic_write
+from rig.files import OutputError, atomic_write
 from rig.frames import read_image
 
 Stats = dict[str, DepthStats]  # depth map path relative to DS -> its figures for the card
@@ -43,14 +43,16 @@ class TaskResult:
 
 
 def run_task(task: LeadTask | KittiTask, ds: str, cfg: BuildConfig) -> TaskResult:
-    """Build one sample (any executor calls this). Bad input becomes `error`, never a raise."""
+    """Build one sample (any executor calls this). Any failure of the sample (bad input, a
+    decoder's error, a full disk) becomes `error`, never a raise: the build lists it, and a
+    rerun tries the sample again."""
     t0 = time.perf_counter()
     stats: Stats = {}
     try:
         record = _BUILDERS[type(task)](task, Path(ds), cfg, stats)
         return TaskResult(task.sample_id, record, None, time.perf_counter() - t0, stats)
-    except (LeadError, OSError, ValueError) as err:
-        msg = f"{type(err).__name__}: {err}"
+    except Exception as err:
+        msg = " ".join(f"{type(err).__name__}: {err}".split())
         return TaskResult(task.sample_id, None, msg, time.perf_counter() - t0)
 
 
@@ -79,11 +81,14 @@ def _neighbours(
     store_prev: Callable[[], str | None] | None, store_next: Callable[[], str | None] | None
 ) -> _Neighbours:
     """Store the neighbours (None: the sample has none on that side). A neighbouring frame
-    that cannot be read is left out: the sample keeps its own frame."""
+    that cannot be read is left out: the sample keeps its own frame. One that cannot be
+    written (a full disk) fails the sample, so that a rerun stores it."""
 
     def kept(store_it: Callable[[], str | None] | None) -> str | None:
         try:
             return None if store_it is None else store_it()
+        except OutputError:
+            raise
         except (LeadError, OSError):
             return None
 

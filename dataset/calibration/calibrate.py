@@ -95,6 +95,9 @@ def calibrate(
         refine_extrinsic = cfg.refine_extrinsic
     tell: CalibrationCallback = progress or (lambda station, step: None)
     cap = open_capture(capture_dir)
+    size = (cap.intrinsics.width, cap.intrinsics.height)
+    frames = FrameFolder(cap.camera_frames, bayer=cap.rig.camera.bayer)
+    frames.check_size(size, "rig.yaml's camera.intrinsics are for")
     names = _station_names(cap, stations)
     windows = _windows(cap, names, cfg.accumulate, tell)
     tell("*", "reading the LiDAR recording")

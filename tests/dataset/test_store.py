@@ -63,6 +63,37 @@ def test_read_depth_failures(tmp_path):
         store.read_depth(tmp_path / "junk.tif")
 
 
+@pytest.mark.parametrize(("value", "shown"), [(np.nan, "nan"), (np.inf, "inf"), (-2.0, "-2.0")])
+def test_read_depth_refuses_values_that_are_not_finite_or_negative(tmp_path, value, shown):
+    """Written by another tool (tifffile here): the reader checks what the writer would."""
+    import tifffile
+
+    d = _depth()
+    d[3, 4:7] = value
+    tifffile.imwrite(tmp_path / "d.tif", d)
+    with pytest.raises(StoreError, match=rf"d\.tif: depths must be finite and >= 0 .* found 3 "
+                       rf"bad value\(s\), e.g. {shown}"):  # fmt: skip
+        store.read_depth(tmp_path / "d.tif")
+
+
+def test_read_depth_checks_the_declared_size_before_decoding(tmp_path):
+    import tifffile
+
+    # 2^28 float32 pixels declared (1 GiB) in a deflated file of a few KB; and a stripped
+    # uncompressed map cut short: both refused from the header alone.
+    store.write_depth(tmp_path / "big.tif", _depth(shape=(16, 16)))
+    with tifffile.TiffFile(tmp_path / "big.tif", mode="r+b") as tif:
+        for name in ("ImageWidth", "ImageLength", "RowsPerStrip"):
+            tif.pages.first.tags[name].overwrite(1 << 14)
+    with pytest.raises(StoreError, match=r"declares 268,435,456 pixels, more than the"):
+        store.read_depth(tmp_path / "big.tif")
+    tifffile.imwrite(tmp_path / "cut.tif", _depth(shape=(400, 600)))
+    data = (tmp_path / "cut.tif").read_bytes()
+    (tmp_path / "cut.tif").write_bytes(data[:1000] + data[-2000:])  # the IFD at the end stays
+    with pytest.raises(StoreError, match=r"cut\.tif: (the header declares|not a readable)"):
+        store.read_depth(tmp_path / "cut.tif")
+
+
 def test_kitti_png_export_round_trip_and_range(tmp_path):
     d = _depth(far=200.0)
     n = store.write_kitti_png(tmp_path / "d.png", d)
@@ -144,6 +175,23 @@ def test_manifest_and_reader_round_trip(tmp_path):
         test.sample(2)
     with pytest.raises(StoreError, match="split"):
         DatasetReader(ds, "holdout")
+
+
+def test_the_reader_stays_inside_the_dataset_and_names_an_unreadable_image(tmp_path):
+    ds, recs = _dataset(tmp_path, n=2)
+    outside = tmp_path / "secret.tif"
+    store.write_depth(outside, _depth(7))
+    (ds / recs[0].partial_depth).unlink()
+    (ds / recs[0].partial_depth).symlink_to(outside)  # the manifest's path is lexically inside
+    reader = DatasetReader(ds)
+    with pytest.raises(StoreError, match=r"cap_0000\.tif: leads outside the dataset"):
+        reader.sample(0)
+    (ds / recs[1].image).write_bytes(b"")  # a 0-byte image: no OpenCV traceback
+    with pytest.raises(StoreError, match=r"\.png: an empty file, not an image"):
+        reader.sample(1)
+    inside = ds / "partial" / "alias.tif"  # a link that stays inside is followed
+    inside.symlink_to(ds / recs[1].partial_depth)
+    np.testing.assert_array_equal(store.read_depth(reader.path("partial/alias.tif")), _depth(1))
 
 
 def test_torn_last_line_is_ignored_and_cut_by_the_next_writer(tmp_path):

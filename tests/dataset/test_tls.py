@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -260,8 +263,45 @@ def test_truncated_las(tmp_path, suffix):
     xyz, intensity = _cloud()
     write_las(tmp_path / f"scan{suffix}", xyz, intensity)
     _truncate(tmp_path / f"scan{suffix}")
-    with pytest.raises(ScanFormatError, match="not a readable LAS/LAZ file"):
+    # LAS: the point records are counted before they are read; LAZ: lazrs finds the end.
+    message = "header announces 500 points of 34 bytes" if suffix == ".las" else "not a readable"
+    with pytest.raises(ScanFormatError, match=message):
         read_tls(tmp_path / f"scan{suffix}")
+
+
+def _declaring(kind: str, tmp_path) -> Path:
+    """A scan of a few hundred bytes whose header declares 10^12 points (4e9 for LAS 1.2)."""
+    path = tmp_path / f"bomb.{kind}"
+    row = "1 2 3 4\n"
+    if kind == "ply":
+        head = "ply\nformat ascii 1.0\nelement vertex 1000000000000\nproperty float x\n"
+        path.write_text(
+            head + "property float y\nproperty float z\nproperty float i\nend_header\n" + row
+        )
+    elif kind == "pcd":
+        head = "VERSION 0.7\nFIELDS x y z i\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"
+        path.write_text(head + "POINTS 1000000000000\nDATA ascii\n" + row)
+    elif kind == "ptx":
+        pose = "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n"
+        path.write_text("1000000\n1000000\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n" + pose + row)
+    else:
+        xyz, intensity = _cloud(3)
+        write_las(path, xyz, intensity)
+        data = bytearray(path.read_bytes())
+        data[107:111] = (4_000_000_000).to_bytes(4, "little")  # LAS 1.2: the point count
+        path.write_bytes(bytes(data))
+    return path
+
+
+@pytest.mark.parametrize("kind", ["ply", "pcd", "ptx", "las", "laz"])
+def test_a_header_declaring_more_points_than_the_file_holds_allocates_nothing(tmp_path, kind):
+    """Refused with the declared count, not by a MemoryError after asking for terabytes."""
+    with pytest.raises(ScanFormatError) as err:
+        read_tls(_declaring(kind, tmp_path))
+    message = str(err.value)
+    assert "MemoryError" not in message
+    if kind != "laz":  # LAZ is read in chunks: lazrs runs out of data after the first
+        assert re.search(r"announces (1,000,000,000,000|4,000,000,000) points", message)
 
 
 def test_garbage_e57(tmp_path):

@@ -1,5 +1,6 @@
 """Helpers of the build tests: a quiet build config, a dataset's file digests, a build killed
-midway, and the simulator's exact poses as the calibration a build takes."""
+midway and the processes it leaves, and the simulator's exact poses as the calibration a build
+takes."""
 
 from __future__ import annotations
 
@@ -49,6 +50,38 @@ def kill_when_manifest_has(proc, manifest: Path, lines: int, timeout_s: float,
         else:
             os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+
+
+def _processes() -> list[tuple[int, str, int, int]]:
+    """(pid, state, parent pid, process group) of every process. Linux /proc."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, IndexError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            out.append((int(stat.parent.name), fields[0], int(fields[1]), int(fields[2])))
+    return out
+
+
+def live_group_members(pgid: int) -> list[int]:
+    """The processes of process group `pgid` that still run (zombies, which only wait for
+    their parent to read their exit status, do not count)."""
+    return [pid for pid, state, _, group in _processes() if state != "Z" and group == pgid]
+
+
+def grandchildren(pid: int) -> list[int]:
+    """The running children of the children of `pid` (a build's pool workers, which the fork
+    server started)."""
+    procs = _processes()
+    kids = {p for p, state, parent, _ in procs if parent == pid and state != "Z"}
+    return [p for p, state, parent, _ in procs if parent in kids and state != "Z"]
+
+
+def wait_until_gone(pgid: int, timeout_s: float) -> list[int]:
+    """Wait for every process of group `pgid` to end; returns the ones left at the timeout."""
+    deadline = time.monotonic() + timeout_s
+    while (left := live_group_members(pgid)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return left
 
 
 def truth_calibration(capture: Path) -> tuple[CalibrationFile, Truth]:

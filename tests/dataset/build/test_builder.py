@@ -3,9 +3,15 @@ alike, kill and resume, Ray, and a build from a simulated capture scored against
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import os
+import shutil
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -13,12 +19,15 @@ import pytest
 
 from dataset import store
 from dataset.build import KittiConfig, build_dataset, plan_kitti
-from dataset.kitti import MODES, crop_size, read_velodyne
+from dataset.kitti import MODES, KittiError, crop_size, read_velodyne
+from rig.capture import CaptureError
 from tests.dataset.build.helpers import (
     build_cfg,
+    grandchildren,
     kill_when_manifest_has,
     tree_hashes,
     truth_calibration,
+    wait_until_gone,
 )
 from tests.dataset.test_kitti import (
     DATE,
@@ -116,6 +125,54 @@ def test_rerun_is_idempotent_and_bad_inputs_are_counted(tmp_path):
     assert tree_hashes(ds) == first  # nothing rewritten differently
 
 
+def test_a_neighbour_that_cannot_be_written_fails_its_samples_and_a_rerun_mends_them(tmp_path):
+    """A write that fails (a full disk; here a folder in the way) is the sample's failure, not
+    a neighbour read as unreadable: the rerun builds what a clean build would, byte for byte."""
+    root, _ = make_kitti_tree(tmp_path / "kitti", n_frames=4)
+    build_dataset(tmp_path / "clean", kitti=root, cfg=build_cfg())
+    ds = store.init_dataset(tmp_path / "ds")
+    blocked = ds / "images" / "kitti" / DRIVE / "image_02" / "0000000001.png"
+    blocked.mkdir(parents=True)
+    s = build_dataset(ds, kitti=root, cfg=build_cfg())
+    # frame 1 in each of the four modes, and frames 0 and 2, its neighbours
+    assert (s.built, s.failed) == (4, 12)
+    assert all("OutputError: cannot write" in err for _, err in s.failures)
+    assert all(r.quality["neighbours_dropped"] == 0 for r in store.read_manifest(ds))
+    blocked.rmdir()
+    s = build_dataset(ds, kitti=root, cfg=build_cfg())
+    assert (s.built, s.skipped, s.failed) == (12, 4, 0)
+    assert tree_hashes(ds) == tree_hashes(tmp_path / "clean")
+
+
+def test_a_refused_build_writes_nothing(tmp_path):
+    (tmp_path / "cap").mkdir()
+    with pytest.raises(CaptureError, match="no such file"):
+        build_dataset(tmp_path / "ds", captures=[tmp_path / "cap"], cfg=build_cfg())
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(KittiError):
+        build_dataset(tmp_path / "empty", kitti=tmp_path / "cap", cfg=build_cfg())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cap", "empty"]
+    assert list((tmp_path / "empty").iterdir()) == []
+
+
+def test_one_empty_camera_frame_is_one_failed_sample(tiny_capture, tmp_path):
+    cap = tmp_path / "cap"
+    cap.mkdir()
+    shutil.copy(tiny_capture / "rig.yaml", cap)
+    shutil.copytree(tiny_capture / "camera", cap / "camera")
+    for name in ("lidar", "tls", "gnss"):
+        (cap / name).symlink_to(tiny_capture / name)
+    (cap / "camera" / "frame_000010.png").write_bytes(b"")  # a camera driver's failed write
+    s = build_dataset(tmp_path / "ds", captures=[cap], cfg=build_cfg())
+    assert s.failures == (
+        ("cap_frame_000010", f"CameraError: {cap}/camera/frame_000010.png: an empty file, not an image"),
+    )  # fmt: skip
+    assert s.built == s.planned - 1
+    by_id = {r.id: r for r in store.read_manifest(tmp_path / "ds")}
+    assert by_id["cap_frame_000009"].next_image is None
+    assert by_id["cap_frame_000011"].quality["neighbours_dropped"] == 1
+
+
 def test_two_processes_build_the_same_dataset(tmp_path):
     root, _ = make_kitti_tree(tmp_path / "kitti", n_frames=4)
     build_dataset(tmp_path / "one", kitti=root, cfg=build_cfg(workers=1))
@@ -147,6 +204,36 @@ def test_kill_and_resume_gives_the_same_dataset_as_a_clean_build(tmp_path):
     assert s.skipped == len(recs) and s.built == total - len(recs) and s.failed == 0
     assert (killed / store.MANIFEST_FILE).read_bytes() == (clean / store.MANIFEST_FILE).read_bytes()
     assert tree_hashes(killed) == tree_hashes(clean)
+
+
+def test_a_worker_killed_midway_fails_its_samples_and_the_build_goes_on(tmp_path):
+    """As the OOM killer would: the samples in flight in the pool fail (a rerun builds them),
+    the build finishes on a new pool."""
+    root, _ = make_kitti_tree(tmp_path / "kitti", n_frames=30)
+    build_dataset(tmp_path / "clean", kitti=root, cfg=build_cfg())
+    ds = tmp_path / "ds"
+    killed: list[int] = []
+
+    def kill_a_worker() -> None:
+        manifest = ds / store.MANIFEST_FILE
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not killed:
+            workers = grandchildren(os.getpid())
+            if workers and manifest.is_file() and manifest.read_bytes().count(b"\n") >= 5:
+                os.kill(workers[0], signal.SIGKILL)
+                killed.append(workers[0])
+            time.sleep(0.005)
+
+    killer = threading.Thread(target=kill_a_worker)
+    killer.start()
+    s = build_dataset(ds, kitti=root, cfg=build_cfg(workers=2))
+    killer.join()
+    assert killed, "no worker was killed"
+    assert 0 < s.failed < s.planned and s.built + s.failed == s.planned
+    assert all("worker process died" in err for _, err in s.failures)
+    s = build_dataset(ds, kitti=root, cfg=build_cfg(workers=2))
+    assert s.failed == 0 and s.built > 0
+    assert tree_hashes(ds) == tree_hashes(tmp_path / "clean")
 
 
 @pytest.mark.slow
@@ -288,8 +375,14 @@ def test_a_killed_two_worker_capture_build_resumes_to_the_clean_dataset(tiny_cap
     proc = subprocess.Popen([sys.executable, str(script), str(killed), str(tiny_capture)], cwd=ROOT,
                             start_new_session=True)  # fmt: skip
     manifest = killed / store.MANIFEST_FILE
-    # the whole group: the parent, the fork server and the workers
-    kill_when_manifest_has(proc, manifest, total // 3, timeout_s=300, group=True)
+    # Only the parent, as the OOM killer or `kill -9 PID` would: its workers, the fork server
+    # and the resource tracker must end by themselves.
+    kill_when_manifest_has(proc, manifest, total // 3, timeout_s=300)
+    try:
+        assert wait_until_gone(proc.pid, timeout_s=30) == [], "processes outlived the build"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
     lines = manifest.read_bytes().count(b"\n")
     assert total // 3 <= lines < total, "the build was not killed midway"
     recs = store.read_manifest(killed)

@@ -5,6 +5,8 @@ others."""
 from __future__ import annotations
 
 import dataclasses
+import errno
+import shutil
 
 import cv2
 import numpy as np
@@ -16,6 +18,7 @@ from dataset.calibration.config import config_from_dict
 from dataset.calibration.outputs import write_outputs
 from rig.capture import load_rig, save_rig
 from rig.errors import CameraError
+from rig.files import OutputError
 from rig.geometry import make_T, rotation_angle_deg, rotation_from_axis_angle
 from rig.sim import load_truth
 from tests.dataset.calibration.sim_fixture import fresh_copy
@@ -69,6 +72,21 @@ def test_a_failing_write_leaves_nothing(run, capture, tmp_path):
     assert not (copy / "calibration.yaml").exists()
     assert not (copy / "qa").exists()
     assert not [p for p in copy.iterdir() if p.name.startswith(".")]
+
+
+def test_a_full_disk_leaves_the_capture_as_it_was(run, capture, small_disk):
+    """The capture's own files stay where they are; what calibration writes goes to a
+    64 KiB disk, which the QA pictures fill."""
+    root = small_disk.path / "cap"
+    root.mkdir()
+    shutil.copy(capture / "rig.yaml", root)
+    for name in ("camera", "lidar", "tls"):
+        (root / name).symlink_to(capture / name)
+    run = dataclasses.replace(run, capture=dataclasses.replace(run.capture, root=root))
+    with pytest.raises(OutputError, match="No space left on device") as err:
+        write_outputs(run)
+    assert err.value.errno == errno.ENOSPC  # the shell's exit 1: the run failed, not the input
+    assert sorted(p.name for p in root.iterdir()) == ["camera", "lidar", "rig.yaml", "tls"]
 
 
 def test_a_rejected_station_carries_no_transform(capture, tmp_path):
