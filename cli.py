@@ -258,6 +258,16 @@ def _ipv4(text: str) -> str:
 
 def _recording_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
+        "--topic",
+        metavar="TOPIC",
+        help="bags only: the Livox point topic, CustomMsg or PointCloud2 (default /livox/lidar)",
+    )
+    parser.add_argument(
+        "--imu-topic",
+        metavar="TOPIC",
+        help="bags only: the sensor_msgs/Imu topic (default /livox/imu where the bag has it)",
+    )
+    parser.add_argument(
         "--port",
         type=_udp_port,
         default=None,
@@ -286,22 +296,23 @@ class _LazyVersion(argparse.Action):
 
 
 def inspect_main(argv: Sequence[str] | None = None) -> int:
-    """lead-inspect: summarise a pcap, pcapng or LVX recording of a Livox sensor."""
+    """lead-inspect: summarise a pcap, pcapng or LVX recording of a Livox sensor, or a bag."""
     parser = _parser(
         "lead-inspect",
         "Summarise a recorded Livox file (pcap, pcapng, LVX 1.0/1.1): packets by data type, real\n"
         "and no-return points, tags, stamps and packet spacing, field of view, status word, bad\n"
-        "and skipped traffic.",
+        "and skipped traffic. A bag (ROS 1 .bag, ROS 2 folder, .mcap): its topics with type,\n"
+        "count, rate and time span, and the same summary of its Livox topic.",
     )
     parser.add_argument("--version", action=_LazyVersion)
-    parser.add_argument("path", help="the recording (.pcap, .pcapng, .lvx)")
+    parser.add_argument("path", help="the recording (.pcap, .pcapng, .lvx, .bag, .mcap, a folder)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     _recording_args(parser)
 
     def body(args: argparse.Namespace) -> int:
         from rig.recording import open_recording, summarize
 
-        with open_recording(args.path, port=args.port, strict=not args.lenient) as rec:
+        with open_recording(args.path, **_open_args(args)) as rec:
             summary = summarize(rec)
         if args.json:
             _print_json(summary)
@@ -352,35 +363,92 @@ def _print_inspect_table(s: dict) -> None:
     ]
     for device in s["devices"]:
         rows.append((f"device {device['device_index']}", fmt(device)))
+    if "topics" in s:
+        rows.insert(0, ("Livox topic", f"{s['lidar_topic']['topic']} ({s['lidar_topic']['type']})"))
+        rows.insert(1, ("IMU topic", fmt(s["imu_topic"])))
+        rows.insert(2, ("point times", fmt(s["point_times"])))
     for name, value in rows:
         table.add_row(name, value)
-    Console().print(table)
+    console = Console()
+    console.print(table)
+    if "topics" in s:
+        topics = Table(title="topics")
+        for col in ("topic", "type", "messages", "rate Hz", "span s"):
+            topics.add_column(col, justify="left" if col in ("topic", "type") else "right")
+        for t in s["topics"]:
+            topics.add_row(t["topic"], t["type"], f"{t['count']:,}", fmt(t["rate_hz"]),
+                           fmt(t["span_s"]))  # fmt: skip
+        console.print(topics)
+
+
+def _open_args(args: argparse.Namespace) -> dict:
+    """open_recording's keywords from the recording options (`_recording_args`)."""
+    out: dict = {"port": args.port, "strict": not args.lenient, "topic": args.topic}
+    if args.imu_topic is not None:
+        out.update(imu_topic=args.imu_topic, imu_required=True)
+    return out
 
 
 def convert_main(argv: Sequence[str] | None = None) -> int:
-    """lead-convert: pcap/pcapng <-> LVX v1.1, and export of points to PLY, LAS or CSV."""
+    """lead-convert: pcap/pcapng <-> LVX v1.1, any recording to a bag, export of points."""
     parser = _parser(
         "lead-convert",
         "Convert a Livox recording by OUT's suffix: .pcap (libpcap, ns) or .lvx (LVX 1.1) copy the\n"
-        "datagrams bit for bit and in order; .ply, .las (1.4, format 6) and .csv export the real\n"
-        "returns (LiDAR frame, metres).",
+        "datagrams bit for bit and in order; .bag (ROS 1), .mcap, or a name without a suffix (a\n"
+        "ROS 2 bag folder) write the stream as livox_ros_driver records it (CustomMsg or\n"
+        "PointCloud2 frames, sensor_msgs/Imu), optionally with camera frames and an NMEA log;\n"
+        ".ply, .las (1.4, format 6) and .csv export the real returns (LiDAR frame, metres).\n"
+        "IN may be a bag too. Example:\n"
+        "  lead-convert CAPTURE/lidar/tele15.pcap drive.bag --frames CAPTURE/camera",
     )
     parser.add_argument("--version", action=_LazyVersion)
-    parser.add_argument("input", metavar="IN", help="a .pcap, .pcapng or .lvx recording")
-    parser.add_argument("output", metavar="OUT", help="the output: .pcap, .lvx, .ply, .las, .csv")
+    parser.add_argument("input", metavar="IN", help="a .pcap, .pcapng, .lvx recording or a bag")
+    parser.add_argument(
+        "output",
+        metavar="OUT",
+        help="the output: .pcap, .lvx, .bag, .mcap, FOLDER, .ply, .las, .csv",
+    )
     _recording_args(parser)
+    bag = parser.add_argument_group("bag outputs")
+    bag.add_argument("--as", dest="points_as", choices=["custommsg", "pointcloud2"],
+                     default="custommsg", help="point message type (default custommsg)")  # fmt: skip
+    bag.add_argument("--frame-ms", type=float, default=100.0, metavar="MS",
+                     help="point message length (default 100, the driver's 10 Hz)")  # fmt: skip
+    bag.add_argument("--storage", choices=["sqlite3", "mcap"], default="sqlite3",
+                     help="a ROS 2 folder's storage (default sqlite3)")  # fmt: skip
+    bag.add_argument(
+        "--frames", metavar="DIR", help="add a camera frames folder as sensor_msgs/Image"
+    )
+    bag.add_argument("--bayer", choices=["RG", "BG", "GR", "GB"],
+                     help="the frames are mosaics of this pattern (bayer_xxxx encodings)")  # fmt: skip
+    bag.add_argument("--nmea", metavar="LOG", help="add an NMEA log as nmea_msgs/Sentence")
+    bag.add_argument("--out-topics", nargs=4, metavar=("LIDAR", "IMU", "CAMERA", "GNSS"),
+                     help="the topics written (default /livox/lidar /livox/imu /camera/image "
+                          "/nmea_sentence)")  # fmt: skip
 
     def body(args: argparse.Namespace) -> int:
-        from rig.recording import convert_recording
+        from pathlib import Path
 
+        from rig.recording import convert_recording
+        from rig.ros.conversion import BagOptions
+
+        topics = dict(zip(("lidar_topic", "imu_topic", "camera_topic", "gnss_topic"),
+                          args.out_topics or ()))  # fmt: skip
+        options = BagOptions(
+            points_as=args.points_as, frame_ms=args.frame_ms, storage=args.storage,
+            frames=Path(args.frames) if args.frames else None, bayer=args.bayer,
+            nmea=Path(args.nmea) if args.nmea else None, **topics,
+        )  # fmt: skip
         progress, done = _convert_progress()
         try:
             result = convert_recording(
-                args.input, args.output, port=args.port, strict=not args.lenient, progress=progress
+                args.input, args.output, progress=progress, bag=options, **_open_args(args)
             )
         finally:
             done()
         what = f"{result.points:,} points" if result.points else f"{result.datagrams:,} datagrams"
+        if result.messages:
+            what = ", ".join(f"{n:,} {t}" for t, n in result.messages.items()) + " messages"
         extra = ""
         if result.bad:
             extra += f", bad {result.bad}"

@@ -139,7 +139,7 @@ def _decode_raw(data: bytes, path: Path, fmt: RawFormat | None) -> np.ndarray:
     return img.astype(np.uint16 if fmt.bits > 8 else np.uint8)
 
 
-def _decode_encoded(data: bytes, path: Path) -> np.ndarray:
+def _decode_encoded(data: bytes, path: Path | str) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CameraError(f"{path}: not a readable image (corrupt or truncated?)")
@@ -150,7 +150,7 @@ def _decode_encoded(data: bytes, path: Path) -> np.ndarray:
     return img
 
 
-def _to_rgb(img: np.ndarray, path: Path) -> np.ndarray:
+def _to_rgb(img: np.ndarray, path: Path | str) -> np.ndarray:
     if img.ndim == 2:
         return img
     if img.shape[2] == 3:
@@ -158,6 +158,19 @@ def _to_rgb(img: np.ndarray, path: Path) -> np.ndarray:
     if img.shape[2] == 4:
         return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     raise CameraError(f"{path}: expected 1, 3 or 4 channels, found {img.shape[2]}")
+
+
+def decode_image(data: bytes, source: str, bayer: str | None = None) -> np.ndarray:
+    """Decode PNG / TIFF / JPEG bytes (`source` names them in errors): (H, W, 3) RGB or (H, W)
+    grey, uint8 or uint16; `bayer` demosaics a single-channel mosaic."""
+    img = _decode_encoded(data, source)
+    if bayer is None:
+        return _to_rgb(img, source)
+    if img.ndim != 2:
+        raise CameraError(
+            f"{source}: expected a single-channel Bayer mosaic, found {img.shape[2]} channels"
+        )
+    return demosaic(img, bayer)
 
 
 def read_image(

@@ -1,7 +1,10 @@
-"""Convert recordings between pcap and LVX, or export their points (`convert_recording`).
+"""Convert recordings between pcap and LVX, write them as bags, or export their points
+(`convert_recording`).
 
 Conversion copies the Livox datagrams bit for bit and in order: pcap(ng) -> LVX v1.1 -> pcap
-gives back the same payloads. LVX has no capture times; going to pcap, a packet's own stamp is
+gives back the same payloads. Any recording, a bag included, can be written as a ROS 1 `.bag`,
+a ROS 2 bag folder or a bare `.mcap` (`rig.ros.conversion`); a bag holds no datagrams, so it
+cannot become a pcap or LVX file. LVX has no capture times; going to pcap, a packet's own stamp is
 its capture time when it looks like Unix time (PTP or GPS stamps between 2000 and 2100), else the
 input file's modification time plus the stamp's offset from the first such stamp.
 """
@@ -31,6 +34,9 @@ from rig.recording.pcap_reader import PcapReader
 from rig.recording.pcap_writer import PcapWriter
 from rig.recording.reader import Recording
 from rig.recording.registry import open_recording
+from rig.ros.conversion import BagOptions, write_bag
+from rig.ros.reader import DEFAULT_IMU_TOPIC
+from rig.ros.writer import bag_kind
 
 _UNIX_2000_NS = 946_684_800 * 1_000_000_000
 _UNIX_2100_NS = 4_102_444_800 * 1_000_000_000
@@ -66,9 +72,10 @@ class ConvertResult:
     """What `convert_recording` wrote: datagrams or points, and what it skipped."""
 
     output: Path
-    kind: str  # "pcap", "lvx", "ply", "las", "csv"
+    kind: str  # "pcap", "lvx", "ply", "las", "csv", "rosbag1", "rosbag2", "mcap"
     datagrams: int = 0
     points: int = 0
+    messages: dict[str, int] = field(default_factory=dict)  # per topic, for a bag
     skipped: dict[str, int] = field(default_factory=dict)
     bad: dict[str, int] = field(default_factory=dict)
 
@@ -84,7 +91,10 @@ def datagram_runs(rec: Recording, sources: list[int] | None = None) -> Iterator[
     elif isinstance(reader, PcapReader):
         yield from _pcap_runs(reader, stats, sources)
     else:
-        raise FormatError(f"cannot read the datagrams of a {rec.format} recording")
+        raise FormatError(
+            f"a {rec.format} recording holds no Livox datagrams: write it as a bag (.bag, .mcap, "
+            "a ROS 2 folder) or export its points (.ply, .las, .csv)"
+        )
     rec.end_pass(stats)
 
 
@@ -190,22 +200,34 @@ def convert_recording(
     port: int | None = None,
     strict: bool = True,
     progress: ConvertCallback | None = None,
+    topic: str | None = None,
+    imu_topic: str | None = DEFAULT_IMU_TOPIC,
+    bag: BagOptions | None = None,
 ) -> ConvertResult:
-    """Convert a pcap / pcapng / LVX recording by `output`'s suffix: .pcap (libpcap, ns), .lvx
-    (v1.1), or a point export (.ply, .las, .csv). progress(bytes_done) is called per chunk of an
-    export, progress(datagrams_done) per chunk of a conversion."""
+    """Convert a pcap / pcapng / LVX recording or a bag by `output`'s suffix: .pcap (libpcap,
+    ns), .lvx (v1.1), a bag (.bag ROS 1, .mcap, no suffix: a ROS 2 folder; laid out by `bag`),
+    or a point export (.ply, .las, .csv). topic / imu_topic: a bag input's topics.
+    progress(bytes_done) is called per chunk of an export (messages done for a bag input),
+    progress(datagrams_done) per chunk of a conversion, progress(points_done) per bag frame."""
     output = Path(output)
     suffix = output.suffix.lower()
-    targets = (".pcap", ".lvx", *EXPORTERS)
-    if suffix not in targets:
-        raise FormatError(f"expected an output ending in {', '.join(targets)}, got {output.name!r}")
+    targets = (".pcap", ".lvx", ".bag", ".mcap", *EXPORTERS)
+    kind = bag_kind(output)
+    if suffix not in targets and kind is None:
+        raise FormatError(
+            f"expected an output ending in {', '.join(targets)} or a ROS 2 bag folder name "
+            f"without a suffix, got {output.name!r}"
+        )
     if output.exists() and output.resolve() == Path(source).resolve():
         # The output replaces its target only at the end, but it would still replace the input.
         raise FormatError(f"the output {output} is the input file; give another name")
     tell = progress or _ignore
-    with open_recording(source, port=port, strict=strict) as rec:
-        result = ConvertResult(output, suffix.lstrip("."))
-        if suffix in EXPORTERS:
+    with open_recording(source, port=port, strict=strict, topic=topic, imu_topic=imu_topic) as rec:
+        result = ConvertResult(output, kind or suffix.lstrip("."))
+        if kind is not None:
+            written = write_bag(output, kind, rec.sweeps, bag or BagOptions(), tell)
+            result.points, result.messages = written.points, written.counts
+        elif suffix in EXPORTERS:
             result.points = EXPORTERS[suffix](output, _points(rec, tell))
         elif suffix == ".lvx":
             result.datagrams = _to_lvx(rec, output, tell)

@@ -29,12 +29,14 @@ from rig.recording.batches import (
 from rig.recording.lvx_format import LvxDevice
 from rig.recording.lvx_reader import LvxReader
 from rig.recording.sweeps import Sweep, SweepCutter
+from rig.ros.reader import BagReader
 
 
 class RecordingReader(Protocol):
     """What `Recording` needs of a format reader.
 
-    format: "pcap", "pcapng" or "lvx"; version: the container version ("2.4", "1.1.0.0").
+    format: "pcap", "pcapng", "lvx", "rosbag1", "rosbag2" or "mcap"; version: the container
+    version ("2.4", "1.1.0.0", "2.0").
     bad / skipped: the container-level counts of the latest pass (by reason / by kind).
     chunks(): one pass, the decoded packets in file order, a block of the file at a time.
     """
@@ -92,9 +94,15 @@ class Recording:
         self.end_pass(stats)
 
     def frames(self, duration_ns: int = DEFAULT_FRAME_NS) -> Iterator[PacketFrame]:
-        """LVX frames as written in the file; for pcap, windows of `duration_ns` of packet stamps
-        (the same cut `LvxWriter` makes)."""
+        """LVX frames as written in the file; a bag's point messages; for pcap, windows of
+        `duration_ns` of packet stamps (the same cut `LvxWriter` makes)."""
         stats = self.begin_pass()
+        if isinstance(self.reader, BagReader):  # a bag's frames are its point messages
+            for index, batch in enumerate(self.reader.chunks()):
+                stats.add_bad(batch.bad)
+                yield PacketFrame(index, index, batch, np.zeros(len(batch.packets), np.uint8))
+            self.end_pass(stats)
+            return
         if isinstance(self.reader, LvxReader):
             for f in self.reader.frames():
                 stats.add_bad(f.batch.bad)

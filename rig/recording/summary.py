@@ -4,6 +4,11 @@
 --json` prints: packets by data type and timestamp type, real and no-return points, tags, stamps
 and packet spacing, extents, range and field of view, the status word, bad and skipped traffic.
 Memory stays bounded whatever the recording's length.
+
+For a bag, a packet is a message of the Livox topic or its IMU topic (`rig.ros.reader`): the
+point keys mean what they mean for a pcap, the SDK-1 ones (data and timestamp types, status
+word) are empty, and "topics" lists every topic of the bag with "lidar_topic", "imu_topic" and
+"point_times" (where the points' times came from) beside it.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import numpy as np
 from rig.livox import DataType, LidarPoints, LidarStatus, PacketBatch
 from rig.recording.lvx_format import LvxDevice
 from rig.recording.reader import Recording
+from rig.ros.reader import BagReader
 
 
 class Summary:
@@ -170,6 +176,13 @@ class Summary:
         if self.imu_first is not None:
             t, gyro, acc = self.imu_first
             out["imu_first"] = {"timestamp_ns": t, "gyro_rad_s": gyro, "acc_g": acc}
+        if isinstance(rec.reader, BagReader):
+            bag = rec.reader
+            out.update(data_types={}, timestamp_type=None, timestamp_types={}, status=None)
+            out["lidar_topic"] = {"topic": bag.lidar.name, "type": bag.lidar.msgtype}
+            out["imu_topic"] = None if bag.imu is None else bag.imu.name
+            out["point_times"] = bag.point_times
+            out["topics"] = bag.topic_table()
         return out
 
     def _fov(self) -> dict[str, Any]:
