@@ -6,11 +6,15 @@ Layout (paths in rig.yaml are relative to the folder holding rig.yaml, or absolu
 
     CAPTURE/
       rig.yaml                  this description
-      lidar/tele15.pcap         the Tele-15 stream (pcap, pcapng or LVX), points + IMU
+      lidar/tele15.pcap         the Tele-15 stream (pcap, pcapng, LVX or a bag), points + IMU
       lidar/tele15.lvx          optional: the same stream in another container
       camera/                   frames (PNG, or Bayer mosaics) + timestamps.csv (`rig.camera`)
       tls/<station>.las         one VZ-2000 scan per station, scanner frame (LAS 1.4; PLY beside)
       gnss/nmea.log             optional: NMEA sentences ($GPRMC), one per line
+
+A bag (ROS 1 .bag, ROS 2 folder, .mcap) may stand for any of the stream, the frames and the GNSS
+log, with the topic to read (`lidar.topic`, `camera.topic`, `gnss.topic`); one bag may hold all
+three.
       truth/                    simulator only: ground truth, never read by the tools
 
 The schema is strict: unknown keys, wrong types and missing fields are errors, reported with the
@@ -24,7 +28,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
@@ -34,6 +38,11 @@ from rig.errors import RigError
 from rig.files import OutputFile
 from rig.geometry import GeometryError, as_transform
 from rig.settings import dump_yaml, parse_yaml, read_yaml, validate
+
+if TYPE_CHECKING:
+    from rig.frames import Frames
+    from rig.nmea import SpeedTrack
+    from rig.recording import Recording
 
 RIG_FILE = "rig.yaml"
 SCHEMA_VERSION = 1
@@ -106,13 +115,18 @@ class IntrinsicsSpec(_Strict):
 
 class LidarSpec(_Strict):
     model: str = "Livox Tele-15"
-    recording: RelPath  # pcap, pcapng or LVX: the one the tools read
+    recording: RelPath  # pcap, pcapng, LVX or a bag: the one the tools read
     alternates: list[RelPath] = Field(default_factory=list)  # the same stream, other containers
+    # bags only: the Livox topic (CustomMsg or PointCloud2; default /livox/lidar) and the
+    # sensor_msgs/Imu topic (default /livox/imu where the bag has one; a named one must be there)
+    topic: str | None = None
+    imu_topic: str | None = None
 
 
 class CameraSpec(_Strict):
     model: str = ""
-    frames: RelPath  # folder with images and timestamps.csv
+    frames: RelPath  # folder with images and timestamps.csv, or a bag with `topic`
+    topic: str | None = None  # a bag's sensor_msgs/Image or CompressedImage topic
     intrinsics: IntrinsicsSpec
     # camera stamp minus LiDAR stamp of the same instant: t_lidar = t_camera - time_offset_ns
     time_offset_ns: int = 0
@@ -120,7 +134,8 @@ class CameraSpec(_Strict):
 
 
 class GnssSpec(_Strict):
-    nmea: RelPath
+    nmea: RelPath  # an NMEA log, or a bag with `topic`
+    topic: str | None = None  # a bag's nmea_msgs/Sentence or sensor_msgs/NavSatFix topic
 
 
 class StationSpec(_Strict):
@@ -194,8 +209,14 @@ _HEADER = """\
 
 
 def dump_rig(spec: RigSpec) -> str:
-    """rig.yaml text of a spec (a comment header, then the keys in schema order)."""
-    return _HEADER + dump_yaml(spec.model_dump(mode="python"))
+    """rig.yaml text of a spec (a comment header, then the keys in schema order; the bag topics
+    only where set)."""
+    data = spec.model_dump(mode="python")
+    for section in ("lidar", "camera", "gnss"):
+        for key in ("topic", "imu_topic"):
+            if isinstance(data.get(section), dict) and data[section].get(key, 0) is None:
+                del data[section][key]
+    return _HEADER + dump_yaml(data)
 
 
 def save_rig(spec: RigSpec, path: str | os.PathLike) -> Path:
@@ -228,6 +249,72 @@ class Capture:
     def camera_frames(self) -> Path:
         return self.path(self.rig.camera.frames)
 
+    def open_lidar(self, strict: bool = True) -> Recording:
+        """The Tele-15 stream (`rig.recording.open_recording`), a bag's topics as rig.yaml says."""
+        from rig.recording import open_recording
+        from rig.ros.bagfile import is_bag
+        from rig.ros.reader import DEFAULT_IMU_TOPIC
+
+        lidar, path = self.rig.lidar, self.lidar_recording
+        if not is_bag(path):
+            for key in ("topic", "imu_topic"):
+                if getattr(lidar, key) is not None:
+                    raise CaptureError(
+                        f"{self.root / RIG_FILE}: lidar.{key} applies to a bag, lidar.recording "
+                        f"{lidar.recording} is not one"
+                    )
+            return open_recording(path, strict=strict)
+        imu = lidar.imu_topic or DEFAULT_IMU_TOPIC
+        return open_recording(path, strict=strict, topic=lidar.topic, imu_topic=imu,
+                              imu_required=lidar.imu_topic is not None)  # fmt: skip
+
+    def frames(self) -> Frames:
+        """The camera frames: a frames folder, or a bag's image topic (`rig.ros.frames`)."""
+        from rig.frames import FrameFolder
+        from rig.ros.bagfile import is_bag
+
+        cam, path = self.rig.camera, self.camera_frames
+        if is_bag(path):
+            if cam.topic is None:
+                raise CaptureError(
+                    f"{self.root / RIG_FILE}: camera.frames {cam.frames} is a bag: give "
+                    "camera.topic, its image topic"
+                )
+            from rig.ros.frames import BagFrames
+
+            return BagFrames(path, cam.topic, cam.bayer)
+        if cam.topic is not None:
+            raise CaptureError(
+                f"{self.root / RIG_FILE}: camera.topic applies to a bag, camera.frames "
+                f"{cam.frames} is not one"
+            )
+        return FrameFolder(path, bayer=cam.bayer)
+
+    def speed_track(self) -> SpeedTrack:
+        """The GNSS speed track (`rig.nmea`): an NMEA log, or a bag's GNSS topic. CaptureError
+        without a gnss section."""
+        from rig.nmea import read_speed_track
+        from rig.ros.bagfile import is_bag
+
+        gnss = self.rig.gnss
+        if gnss is None:
+            raise CaptureError(f"{self.root / RIG_FILE}: no gnss section")
+        path = self.path(gnss.nmea)
+        if not is_bag(path):
+            if gnss.topic is not None:
+                raise CaptureError(
+                    f"{self.root / RIG_FILE}: gnss.topic applies to a bag, gnss.nmea "
+                    f"{gnss.nmea} is not one"
+                )
+            return read_speed_track(path)
+        if gnss.topic is None:
+            raise CaptureError(
+                f"{self.root / RIG_FILE}: gnss.nmea {gnss.nmea} is a bag: give gnss.topic"
+            )
+        from rig.ros.gnss import bag_speed_track
+
+        return bag_speed_track(path, gnss.topic)
+
     @property
     def intrinsics(self) -> Intrinsics:
         return self.rig.camera.intrinsics.to_intrinsics()
@@ -254,18 +341,21 @@ class Capture:
 
     def missing_files(self) -> list[str]:
         """The rig.yaml entries whose file or folder does not exist, as 'key: path'."""
+        from rig.ros.bagfile import is_bag
+
         want = [("lidar.recording", self.rig.lidar.recording, False)]
         want += [
             (f"lidar.alternates[{i}]", p, False) for i, p in enumerate(self.rig.lidar.alternates)
         ]
-        want.append(("camera.frames", self.rig.camera.frames, True))
+        want.append(("camera.frames", self.rig.camera.frames, self.rig.camera.topic is None))
         if self.rig.gnss is not None:
             want.append(("gnss.nmea", self.rig.gnss.nmea, False))
         want += [(f"stations[{s.name}].scan", s.scan, False) for s in self.rig.stations]
         bad = []
         for key, rel, folder in want:
             p = self.path(rel)
-            if not (p.is_dir() if folder else p.is_file()):
+            # a bag may be a file or a ROS 2 folder
+            if not (p.is_dir() if folder else p.is_file() or (p.is_dir() and is_bag(p))):
                 bad.append(f"{key}: {rel}")
         return bad
 

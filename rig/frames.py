@@ -16,6 +16,7 @@ import os
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -220,9 +221,59 @@ class CameraFrame:
     raw_format: RawFormat | None = None
     size: tuple[int, int] | None = None
 
+    @property
+    def stem(self) -> str:
+        return self.path.stem
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def key(self) -> str:
+        """Identifies the frame among every capture's frames: its file."""
+        return str(self.path)
+
     def image(self) -> np.ndarray:
         """(H, W, 3) RGB or (H, W) grey, uint8 or uint16 (see `read_image`)."""
         return read_image(self.path, self.bayer, self.raw_format, self.size)
+
+
+class Frame(Protocol):
+    """A camera frame wherever it lies: a file (`CameraFrame`) or a bag message
+    (`rig.ros.frames.BagFrame`). stem: its name without suffix (`frame_000012`); name: what
+    messages call it; key: unique among every capture's frames."""
+
+    @property
+    def timestamp_ns(self) -> int: ...
+
+    @property
+    def bayer(self) -> str | None: ...
+
+    @property
+    def stem(self) -> str: ...
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def key(self) -> str: ...
+
+    def image(self) -> np.ndarray: ...
+
+
+class Frames(Protocol):
+    """A capture's camera frames in time order: a `FrameFolder` or `rig.ros.frames.BagFrames`.
+    timestamps_ns: (F,) int64, camera clock."""
+
+    timestamps_ns: np.ndarray
+    bayer: str | None
+
+    def __len__(self) -> int: ...
+
+    def frame(self, i: int) -> Frame: ...
+
+    def load(self, i: int) -> np.ndarray: ...
 
 
 def _parse_timestamps(folder: Path) -> tuple[list[str], np.ndarray]:

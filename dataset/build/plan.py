@@ -26,9 +26,8 @@ from rig.association import points_for_frames
 from rig.camera import Intrinsics, undistorted_intrinsics
 from rig.capture import Capture, open_capture
 from rig.errors import SyncError
-from rig.frames import FrameFolder
-from rig.nmea import read_speed_track, travelled_m
-from rig.recording import open_recording
+from rig.frames import Frame
+from rig.nmea import travelled_m
 
 Travel = tuple[float | None, float | None]  # metres driven t-1 -> t and t -> t+1, None: unknown
 
@@ -38,23 +37,28 @@ Travel = tuple[float | None, float | None]  # metres driven t-1 -> t and t -> t+
 
 @dataclass(frozen=True)
 class FrameRef:
-    """A camera frame to store: its source file (and Bayer pattern), and where it goes in DS."""
+    """A camera frame to store: its source (a file or a bag message, `rig.frames.Frame`), and
+    where it goes in DS."""
 
-    path: str
+    frame: Frame
     stored: str  # relative to DS
-    bayer: str | None = None
+
+    @property
+    def path(self) -> str:
+        """The source frame's key (its file, or its place in a bag)."""
+        return self.frame.key
 
 
 @dataclass(frozen=True)
 class StationRef:
     """An accepted station: its scan, `T_lidar_tls` (4, 4), and the camera frames of its
-    window (source paths, Bayer pattern), which show what moved during the scan."""
+    window (their sources, Bayer pattern), which show what moved during the scan."""
 
     name: str
     scan: str
     T_lidar_tls: np.ndarray
     verdict: str = ""
-    frames: tuple[str, ...] = ()
+    frames: tuple[Frame, ...] = ()
     frame_times_ns: tuple[int, ...] = ()  # of `frames`, LiDAR clock
     bayer: str | None = None
 
@@ -199,7 +203,7 @@ def plan_capture(
     already built (their LiDAR window is not shipped to a worker)."""
     cap = open_capture(capture_dir)
     name = store.check_sample_id(cap.root.resolve().name)
-    frames = FrameFolder(cap.camera_frames, bayer=cap.rig.camera.bayer)
+    frames = cap.frames()
     calib = calibration if calibration is not None else load_calibration(cap.root)
     notes: list[str] = []
     entries: dict[str, StationEntry] = {}
@@ -230,7 +234,7 @@ def plan_capture(
             continue
         station = StationRef(
             spec.name, str(cap.scan_path(spec.name)), accepted[spec.name], entry.verdict,
-            tuple(str(frames.frame(int(i)).path) for i in np.flatnonzero(inside)),
+            tuple(frames.frame(int(i)) for i in np.flatnonzero(inside)),
             tuple(int(t) for t in lidar_t[inside]), frames.bayer,
         )  # fmt: skip
         for k in np.flatnonzero(inside):
@@ -238,7 +242,7 @@ def plan_capture(
     split_cfg = cfg.splits
     wanted: dict[int, tuple[str, str, StationRef | None]] = {}
     for i in range(len(frames)):
-        stem = Path(frames.frame(i).path).stem
+        stem = frames.frame(i).stem
         if i in station_of:
             st = station_of[i]
             wanted[i] = (f"{name}_{st.name}_{stem}", "test", st)
@@ -250,8 +254,8 @@ def plan_capture(
             wanted[-1 - i] = (f"{name}_{stem}", split, None)
 
     def frame_ref(i: int) -> FrameRef:
-        path = frames.frame(i).path
-        return FrameRef(str(path), f"images/{name}/{Path(path).stem}.png", frames.bayer)
+        frame = frames.frame(i)
+        return FrameRef(frame, f"images/{name}/{frame.stem}.png")
 
     def neighbour(i: int) -> FrameRef | None:
         return frame_ref(i) if 0 <= i < len(frames) else None
@@ -259,7 +263,7 @@ def plan_capture(
     def tasks() -> Iterator[LeadTask]:
         p = cfg.partial
         window = int(p.window_ms * 1e6)
-        with open_recording(cap.lidar_recording) as rec:
+        with cap.open_lidar() as rec:
             stream = points_for_frames(rec, frames.timestamps_ns, window, int(p.max_offset_ms * 1e6),
                                        offset)  # fmt: skip
             for fp in stream:
@@ -271,7 +275,7 @@ def plan_capture(
                     yield LeadTask(
                         sample_id=store.check_sample_id(sid), split=split, capture=name,
                         frame=frame_ref(i), prev=neighbour(i - 1), next=neighbour(i + 1),
-                        frame_name=Path(frames.frame(i).path).stem,
+                        frame_name=frames.frame(i).stem,
                         timestamp_ns=int(fp.timestamp_ns), intrinsics=intr, raw_intrinsics=raw_intr,
                         T_cam_lidar=T_cl,
                         points_lidar=np.ascontiguousarray(fp.points.xyz, dtype=np.float32),
@@ -302,7 +306,7 @@ def _frame_travel(
     if cap.rig.gnss is None or len(frame_utc_ns) < 2:
         return out
     try:
-        track = read_speed_track(cap.path(cap.rig.gnss.nmea))
+        track = cap.speed_track()
     except SyncError as err:
         notes.append(f"{name}: {err}: no travel distances")
         return out

@@ -52,7 +52,6 @@ from dataset.tls import read_tls
 from rig.camera import undistort_image
 from rig.errors import LeadError
 from rig.files import atomic_write
-from rig.frames import read_image
 from rig.geometry import invert, transform_points
 from rig.timebase import adjusted_gps_to_unix_ns
 
@@ -261,7 +260,7 @@ def station_ground_truth(
     gt = invalidate(gt, moving)
     record("dynamic", gt)
     moved = 0
-    if g.motion_mask and task.frame.path in st.frames:
+    if g.motion_mask and task.frame.frame in st.frames:
         mask = _motion(task, view, gt, g)
         moved = int((mask & (gt > 0)).sum())
         gt = invalidate(gt, mask)
@@ -328,16 +327,16 @@ def _station_motion(
     images: list[np.ndarray] = []
     times: list[int] = []
     used: list[str] = []
-    for path, t in zip(st.frames, st.frame_times_ns, strict=True):
+    for frame, t in zip(st.frames, st.frame_times_ns, strict=True):
         try:
-            img = read_image(Path(path), st.bayer)
+            img = frame.image()
         except (LeadError, OSError):
             continue
         if raw != intr:
             img = undistort_image(img, raw, intr)
         images.append(img)
         times.append(t)
-        used.append(path)
+        used.append(frame.key)
     if not images:
         return (), np.zeros(0, np.int64), np.zeros((0, intr.height, intr.width), dtype=bool)
     moved = motion_masks(np.stack(images), abs_threshold=g.motion_abs_threshold,

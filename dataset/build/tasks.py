@@ -25,7 +25,6 @@ from dataset.render import render_partial_depth
 from rig.camera import Intrinsics, undistort_image
 from rig.errors import LeadError
 from rig.files import atomic_write
-from rig.frames import read_image
 
 Stats = dict[str, DepthStats]  # depth map path relative to DS -> its figures for the card
 
@@ -144,7 +143,7 @@ def _store_frame(ref: FrameRef, ds: Path, task: LeadTask, fsync: bool) -> str:
     differ from the camera's (once: an existing file is complete)."""
     dest = ds / ref.stored
     if not dest.is_file():
-        img = read_image(Path(ref.path), ref.bayer)
+        img = ref.frame.image()
         if task.raw_intrinsics != task.intrinsics:
             img = undistort_image(img, task.raw_intrinsics, task.intrinsics)
         atomic_write(dest, store.encode_png(img), fsync=fsync)

@@ -35,9 +35,7 @@ from dataset.errors import StationError
 from dataset.tls import TlsScan, read_tls
 from rig.camera import Intrinsics
 from rig.capture import Capture, open_capture
-from rig.frames import FrameFolder
 from rig.geometry import transform_points
-from rig.recording import open_recording
 
 CalibrationCallback = Callable[[str, str], None]  # (station, or "*" for the capture; step)
 
@@ -98,7 +96,7 @@ def calibrate(
     names = _station_names(cap, stations)
     windows = _windows(cap, names, cfg.accumulate, tell)
     tell("*", "reading the LiDAR recording")
-    with open_recording(cap.lidar_recording) as rec:
+    with cap.open_lidar() as rec:
         data = collect(rec, windows, cfg.accumulate)
     results = tuple(_station(cap, name, data[name], cfg, tell) for name in names)
     T_cam_lidar, refinement = cap.T_cam_lidar, None
@@ -126,7 +124,7 @@ def _windows(
     windows = {n: _window(cap.station(n).window_ns) for n in names}
     if cfg.window == "detect":
         tell("*", "detecting still windows")
-        with open_recording(cap.lidar_recording) as rec:
+        with cap.open_lidar() as rec:
             still = detect_still_windows(rec, cfg)
         windows = {n: pick_window(w, still, n) for n, w in windows.items()}
     return windows
@@ -155,7 +153,7 @@ def _station(
 def station_frames(cap: Capture, window_ns: tuple[int, int], limit: int | None = None) -> list[int]:
     """Indices of the camera frames inside a window (LiDAR clock), middle first; the frame
     nearest the window's middle when none falls inside."""
-    frames = FrameFolder(cap.camera_frames, bayer=cap.rig.camera.bayer)
+    frames = cap.frames()
     t = np.asarray(frames.timestamps_ns, np.int64) - int(cap.rig.camera.time_offset_ns)
     mid = (window_ns[0] + window_ns[1]) // 2
     inside = np.flatnonzero((t >= window_ns[0]) & (t <= window_ns[1]))
@@ -170,7 +168,7 @@ def refine_T_cam_lidar(
 ) -> Refinement:
     """Refine cap's T_cam_lidar from the accepted stations' frames
     (`dataset.calibration.extrinsic`)."""
-    frames = FrameFolder(cap.camera_frames, bayer=cap.rig.camera.bayer)
+    frames = cap.frames()
     accepted = [s for s in results if s.accepted]
     refine_cfg = cfg.refine
     if refine_cfg.method == "mi" and any(st.scan.intensity is None for st in accepted):

@@ -31,7 +31,6 @@ from dataset.calibration.qa import caption, overlay, residual_histogram, write_p
 from dataset.errors import CalibrationFileError
 from rig.capture import IntrinsicsSpec
 from rig.files import OutputFolder
-from rig.frames import FrameFolder
 
 if TYPE_CHECKING:  # the simulator is a test and benchmark input, not a dependency
     from rig.sim.truth import Truth
@@ -151,7 +150,7 @@ def qa_pictures(run: CalibrationRun) -> dict[str, np.ndarray]:
     """File name -> RGB image: per station the TLS over its middle camera frame, and the
     histogram of the MEMS-to-TLS residuals."""
     cap, cfg = run.capture, run.config.qa
-    frames = FrameFolder(cap.camera_frames, bayer=cap.rig.camera.bayer)
+    frames = cap.frames()
     out: dict[str, np.ndarray] = {}
     for st in run.stations:
         a = st.alignment
@@ -164,7 +163,7 @@ def qa_pictures(run: CalibrationRun) -> dict[str, np.ndarray]:
             state = "REJECTED (drawn at its rejected alignment)"
         lines = [
             f"{st.name}: {state}",
-            f"frame {Path(frames.frame(index).path).name}; TLS by depth, white: its depth edges",
+            f"frame {frames.frame(index).name}; TLS by depth, white: its depth edges",
         ]
         out[f"{st.name}_overlay.png"] = caption(img, lines)
         out[f"{st.name}_residuals.png"] = residual_histogram(

@@ -211,7 +211,7 @@ def convert_recording(
     progress(datagrams_done) per chunk of a conversion, progress(points_done) per bag frame."""
     output = Path(output)
     suffix = output.suffix.lower()
-    targets = (".pcap", ".lvx", ".bag", ".mcap", *EXPORTERS)
+    targets = (".pcap", ".lvx", *EXPORTERS, ".bag", ".mcap")
     kind = bag_kind(output)
     if suffix not in targets and kind is None:
         raise FormatError(

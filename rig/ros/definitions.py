@@ -14,7 +14,8 @@ from collections.abc import Iterable
 
 from rig.errors import FormatError
 
-# The Livox drivers' point cloud message (livox_ros_driver for ROS 1, livox_ros_driver2 for both):
+# The Livox drivers' point cloud message (livox_ros_driver for ROS 1, livox_ros_driver2 for both,
+# livox_interfaces for livox_ros2_driver):
 # the same fields in both, the header written the way each ROS version spells it.
 CUSTOM_POINT_MSG = """\
 uint32 offset_time      # offset time relative to the base time
@@ -40,7 +41,7 @@ NMEA_SENTENCE_MSG = """\
 string sentence
 """
 
-LIVOX_PACKAGES = ("livox_ros_driver", "livox_ros_driver2")
+LIVOX_PACKAGES = ("livox_ros_driver", "livox_ros_driver2", "livox_interfaces")
 CUSTOM_MSG_TYPES = tuple(f"{p}/msg/CustomMsg" for p in LIVOX_PACKAGES)
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 IMU = "sensor_msgs/msg/Imu"

@@ -31,7 +31,7 @@ def test_stations_without_an_accepted_calibration_give_no_test_samples(tiny_capt
 def test_frame_travel_without_gnss_or_without_fixes_is_unknown_and_noted(tmp_path):
     from types import SimpleNamespace
 
-    from rig.nmea import format_rmc
+    from rig.nmea import format_rmc, read_speed_track
 
     frames = 1_713_598_036_000_000_000 + np.arange(4, dtype=np.int64) * 100_000_000
     no_gnss = SimpleNamespace(rig=SimpleNamespace(gnss=None))
@@ -42,7 +42,7 @@ def test_frame_travel_without_gnss_or_without_fixes_is_unknown_and_noted(tmp_pat
     def cap(lines):
         log.write_text("".join(line + "\r\n" for line in lines))
         return SimpleNamespace(rig=SimpleNamespace(gnss=SimpleNamespace(nmea="nmea.log")),
-                               path=lambda rel: tmp_path / rel)  # fmt: skip
+                               speed_track=lambda: read_speed_track(log))  # fmt: skip
 
     late = [format_rmc(int(frames[-1]) + k * 1_000_000_000, 48.0, 11.0, 2.0) for k in (1, 2)]
     assert np.isnan(_frame_travel(cap(late), frames, "cap", notes)).all()

@@ -36,7 +36,10 @@ def test_reader_is_chosen_by_magic_not_suffix(tmp_path):
 @pytest.mark.parametrize("data", [b"", b"PK\x03\x04 not a capture", b"LASF" + bytes(100)])
 def test_unknown_files_are_refused(tmp_path, data):
     path = write(tmp_path, "x.bin", data)
-    with pytest.raises(FormatError, match=r"expected a pcap, pcapng or LVX file, got 'x.bin'"):
+    with pytest.raises(
+        FormatError,
+        match=r"expected a pcap, pcapng or LVX file or a ROS 1 / ROS 2 / MCAP bag, got .x.bin.",
+    ):
         open_recording(path)
 
 
