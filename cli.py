@@ -1119,6 +1119,12 @@ def calibrate_main(argv: Sequence[str] | None = None) -> int:
         "--station", action="append", metavar="NAME", help="calibrate only this station (repeat)"
     )
     parser.add_argument(
+        "--mcap",
+        metavar="OUT",
+        help="also write the calibration as a Foxglove MCAP: per station the accumulated sweep, "
+        "the aligned scan, the camera frame with the scan projected, the TF tree",
+    )
+    parser.add_argument(
         "--refine-extrinsic",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -1163,6 +1169,14 @@ def _calibrate(args: argparse.Namespace) -> int:
             progress=progress,
         )
         paths = write_outputs(run, created_by=f"lead-calibrate {_version()}")
+        if args.mcap:
+            from pathlib import Path
+
+            from dataset.scene import calibration_scene
+
+            progress("*", "writing the Foxglove MCAP")
+            calibration_scene(run, args.mcap)
+            paths.append(Path(args.mcap))
     finally:
         stop()
     report = summary(run)
@@ -1194,6 +1208,37 @@ def _calibrate_progress(quiet: bool):
         bar.update(task, description=f"{where}{step}")
 
     return update, bar.stop
+
+
+# --- lead-export (Foxglove) ----------------------------------------------------------------------
+
+
+def export_main(argv: Sequence[str] | None = None) -> int:
+    """lead-export DS --sample ID [--sample ID ...] OUT.mcap"""
+    parser = _parser(
+        "lead-export",
+        "Write dataset samples as a Foxglove MCAP: per sample its image, camera calibration,\n"
+        "partial depth and ground truth as point clouds in its camera frame (topics /ID/image,\n"
+        "/ID/calibration, /ID/partial, /ID/gt). For a calibration: lead-calibrate --mcap.",
+    )
+    parser.add_argument("dataset", metavar="DS", help="dataset folder")
+    parser.add_argument("output", metavar="OUT", help="the .mcap file to write")
+    parser.add_argument("--sample", action="append", required=True, metavar="ID",
+                        help="a sample id (repeat)")  # fmt: skip
+    _add_version(parser)
+
+    def body(args: argparse.Namespace) -> int:
+        from dataset.scene import sample_scene
+        from dataset.store import StoreError
+
+        if not args.output.lower().endswith(".mcap"):
+            raise StoreError(f"lead-export writes an .mcap file, got {args.output!r}")
+        counts = sample_scene(args.dataset, args.sample, args.output)
+        print(f"lead-export: wrote {sum(counts.values()):,} messages on {len(counts)} topics to "
+              f"{args.output}", file=sys.stderr)  # fmt: skip
+        return 0
+
+    return _run(body, parser, argv)
 
 
 def _print_calibrate_summary(report: dict, paths) -> None:

@@ -51,7 +51,9 @@ def test_the_bag_capture_reads_its_sources_from_the_bag(bag_capture, capture):
     assert np.array_equal(frames.load(3), original.load(3))
     assert frames.frame(3).stem == original.frame(3).stem
     track, want = cap.speed_track(), open_capture(capture).speed_track()
-    assert np.array_equal(track.utc_ns, want.utc_ns) and np.array_equal(track.speed_mps, want.speed_mps)
+    assert np.array_equal(track.utc_ns, want.utc_ns) and np.array_equal(
+        track.speed_mps, want.speed_mps
+    )
 
 
 def test_same_verdicts_and_poses(run, bag_run):
@@ -76,5 +78,7 @@ def test_same_dataset(run, bag_run, capture, bag_capture, tmp_path):
     assert files == sorted(p.relative_to(ds["bag"]) for p in ds["bag"].rglob("*") if p.is_file())
     samples = [f for f in files if f.parts[0] in ("images", "partial", "gt")]
     assert any(f.parts[0] == "gt" for f in samples)  # station samples with ground truth
-    same, differ, _ = filecmp.cmpfiles(ds["pcap"], ds["bag"], [str(f) for f in files], shallow=False)
+    same, differ, _ = filecmp.cmpfiles(
+        ds["pcap"], ds["bag"], [str(f) for f in files], shallow=False
+    )
     assert differ == [] and len(same) == len(files)
