@@ -3,6 +3,8 @@ schemas decoded from the file's own FileDescriptorSets."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 from mcap.reader import make_reader
 
@@ -27,10 +29,8 @@ def read_scene(path):
                 desc = pool.FindMessageTypeByName(schema.name)
             except KeyError:
                 for fd in FileDescriptorSet.FromString(schema.data).file:
-                    try:
+                    with contextlib.suppress(TypeError):  # already added by another schema
                         pool.Add(fd)
-                    except TypeError:  # already added through another schema
-                        pass
                 desc = pool.FindMessageTypeByName(schema.name)
             cls = message_factory.GetMessageClass(desc)
             out.setdefault(channel.topic, []).append((schema.name, cls.FromString(message.data)))
