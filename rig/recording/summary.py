@@ -107,11 +107,12 @@ class Summary:
         for extent, a, b in zip(self.extent, lo, hi):
             _extend(extent, a, b)
         x, y, z = c
-        rho2 = x * x
-        rho2 += y * y
-        r2 = rho2 + z * z
+        with np.errstate(over="ignore"):  # a bag's float coordinates may be anything
+            rho2 = x * x
+            rho2 += y * y
+            r2 = rho2 + z * z
         _extend(self.r2, float(np.fmin.reduce(r2)), float(np.fmax.reduce(r2)))
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             el = z / np.sqrt(rho2)
             _extend(self.el_ratio, float(np.fmin.reduce(el)), float(np.fmax.reduce(el)))
             if lo[0] > 0.0:

@@ -14,11 +14,12 @@ elsewhere, a bad compression block) comes out as one FormatError naming the file
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from rig.errors import FormatError, LeadError
 from rig.ros.codec import Codec, codec
@@ -68,6 +69,79 @@ class Topic:
     idl: bool = False
 
 
+def check_records(path: Path, fmt: str) -> None:
+    """Walk a ROS 1 bag's or an MCAP file's top-level records by their lengths alone (a read of
+    a few bytes per record) and refuse a length that runs past the end of the file: the
+    container libraries read a record of its stated length in one call, so a lying length
+    would allocate up to 4 GiB (ROS 1) or more (MCAP) before failing."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        if fmt == "rosbag1":
+            pos = len(ROSBAG1_MAGIC)
+            while pos < size:
+                for _ in range(2):  # the header, then the data
+                    f.seek(pos)
+                    head = f.read(4)
+                    n = int.from_bytes(head, "little") if len(head) == 4 else size
+                    if pos + 4 + n > size:
+                        raise FormatError(
+                            f"{path.name}: the record at byte {pos} claims {n} bytes, the file "
+                            f"ends {size - pos - 4} bytes later (truncated or corrupt)"
+                        )
+                    pos += 4 + n
+        else:
+            pos, end = len(MCAP_MAGIC), size - len(MCAP_MAGIC)
+            while pos < end:
+                f.seek(pos)
+                head = f.read(9)
+                n = int.from_bytes(head[1:], "little") if len(head) == 9 else size
+                if pos + 9 + n > end:
+                    raise FormatError(
+                        f"{path.name}: the MCAP record at byte {pos} claims {n} bytes, the file "
+                        f"ends {end - pos - 9} bytes later (truncated or corrupt)"
+                    )
+                pos += 9 + n
+
+
+class _CappedFile(io.BufferedReader):
+    """A file whose reads never ask for more than what is left: rosbags reads a record of its
+    stated length in one call, and a length from an index that points into the middle of other
+    data would otherwise allocate gigabytes before the read comes up short."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(io.FileIO(path, "rb"))
+        self._size = os.fstat(self.fileno()).st_size
+
+    def read(self, size: int | None = -1) -> bytes:
+        if size is not None and size > 0:
+            size = min(size, max(0, self._size - self.tell()))
+        return super().read(size)
+
+
+class _CappedPath(type(Path())):  # type: ignore[misc]
+    """A path whose open() for reading gives a `_CappedFile` (what rosbags' readers open)."""
+
+    def open(self, mode: str = "r", *args: Any, **kwargs: Any) -> Any:
+        if mode == "rb":
+            return _CappedFile(Path(self))
+        return super().open(mode, *args, **kwargs)
+
+
+def _rosbag2_folder(path: Path) -> Any:
+    """rosbags' ROS 2 folder reader, its MCAP storage files read through `_CappedFile`."""
+    from rosbags.rosbag2.reader import DirectoryReader
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    class CappedMcap(McapReader):
+        def __init__(self, p: Any) -> None:
+            super().__init__(_CappedPath(p))
+
+    class Folder(DirectoryReader):
+        STORAGE_PLUGINS: ClassVar = {**DirectoryReader.STORAGE_PLUGINS, "mcap": CappedMcap}
+
+    return Folder(path)
+
+
 def _fail(path: Path, err: BaseException) -> FormatError:
     text = " ".join(str(err).split()) or "no detail"
     return FormatError(f"{path.name}: unreadable bag ({type(err).__name__}: {text})")
@@ -100,6 +174,11 @@ class BagFile:
     # opening
 
     def _open(self) -> None:
+        if self.format in ("rosbag1", "mcap"):
+            check_records(self.path, self.format)
+        elif self.path.is_dir():
+            for storage in sorted(self.path.glob("*.mcap")):
+                check_records(storage, "mcap")
         if self.format == "mcap":
             self._open_mcap()
         else:
@@ -110,14 +189,13 @@ class BagFile:
             from rosbags.rosbag1 import Reader as Reader1
 
             reader: Any = Reader1(self.path)
+            reader.path = _CappedPath(self.path)
             reader.open()
             self.version = "2.0"
         else:
             path = self.path.parent if self.path.name == "metadata.yaml" else self.path
             if path.is_dir():
-                from rosbags.rosbag2 import Reader as Reader2
-
-                reader = Reader2(path)
+                reader = _rosbag2_folder(path)
                 reader.open()
                 self.version = _rosbag2_version(path)
             else:  # a bare .db3, whatever its suffix
@@ -154,9 +232,8 @@ class BagFile:
                 data if fmt is not None and getattr(fmt, "name", "") != "NONE" else "",
                 getattr(fmt, "name", "") == "IDL",
             )
-        if self.format == "rosbag1" or self.path.is_dir() or self.path.name == "metadata.yaml":
-            count = sum(t.count for t in self.topics.values())
-            if count:
+        if self.format == "rosbag1":
+            if sum(t.count for t in self.topics.values()):
                 self.start_ns, self.end_ns = int(reader.start_time), int(reader.end_time)
         else:
             meta = reader.metadata
@@ -164,10 +241,11 @@ class BagFile:
                 self.start_ns, self.end_ns = int(meta.start_time), int(meta.end_time)
 
     def _open_mcap(self) -> None:
-        from mcap.reader import make_reader
+        from mcap.reader import SeekingReader
 
         self._file = open(self.path, "rb")  # noqa: SIM115 (kept open for the bag's life)
-        reader = make_reader(self._file)
+        # no record may be longer than the file: a lying length fails before it allocates
+        reader = SeekingReader(self._file, record_size_limit=self.path.stat().st_size)
         self._handle = reader
         header = reader.get_header()
         self.version = f"{header.profile or 'no'} profile"

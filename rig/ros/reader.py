@@ -142,9 +142,13 @@ class BagReader:
         first: dict[str, int] = {}
         last: dict[str, int] = {}
         with open_bag(self.path) as bag:
-            for topic, log_ns, _ in bag.messages(list(self.topics)):
-                first.setdefault(topic, log_ns)
-                last[topic] = log_ns
+            try:
+                for topic, log_ns, _ in bag.messages(list(self.topics)):
+                    first.setdefault(topic, log_ns)
+                    last[topic] = log_ns
+            except FormatError:
+                if self.strict:
+                    raise  # lenient: the times up to where the container breaks
         out = []
         for name, t in sorted(self.topics.items()):
             t0, t1 = first.get(name), last.get(name)

@@ -126,4 +126,6 @@ def test_frames_and_nmea_go_into_the_bag(tmp_path):
         for i in range(3):
             assert np.array_equal(frames.load(i), want.load(i))
         track, log = bag_speed_track(out, "/nmea_sentence"), read_speed_track(tmp_path / "nmea.log")
-        assert np.array_equal(track.utc_ns, log.utc_ns) and np.array_equal(track.speed_mps, log.speed_mps)
+        assert np.array_equal(track.utc_ns, log.utc_ns) and np.array_equal(
+            track.speed_mps, log.speed_mps
+        )
