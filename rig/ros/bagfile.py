@@ -19,7 +19,7 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 from rig.errors import FormatError, LeadError
 from rig.ros.codec import Codec, codec
@@ -136,10 +136,9 @@ def _rosbag2_folder(path: Path) -> Any:
         def __init__(self, p: Any) -> None:
             super().__init__(_CappedPath(p))
 
-    class Folder(DirectoryReader):
-        STORAGE_PLUGINS: ClassVar = {**DirectoryReader.STORAGE_PLUGINS, "mcap": CappedMcap}
-
-    return Folder(path)
+    folder = DirectoryReader(path)
+    folder.STORAGE_PLUGINS = {**DirectoryReader.STORAGE_PLUGINS, "mcap": CappedMcap}
+    return folder
 
 
 def _fail(path: Path, err: BaseException) -> FormatError:

@@ -101,7 +101,7 @@ def test_image_whose_size_disagrees_with_its_encoding(tmp_path):
     frames = BagFrames(path, "/cam")
     assert frames.load(0).shape == (4, 5, 3)
     with pytest.raises(
-        CameraError, match="a 5x4 rgb8 image needs .* 60 bytes, the message holds 59"
+        CameraError, match=r"a 5x4 rgb8 image needs .* 60 bytes, the message holds 59"
     ):
         frames.load(1)
     with pytest.raises(CameraError, match="unsupported encoding 'yuv422'"):
@@ -123,9 +123,8 @@ def _seed(kind: str, name: str, tmp_path_factory) -> bytes:
 def _read_bag(path) -> None:
     """Strict: a result or a LeadError. Lenient: once open, reading never raises."""
     with bounded():
-        with contextlib.suppress(LeadError):
-            with open_recording(path) as rec:
-                summarize(rec)
+        with contextlib.suppress(LeadError), open_recording(path) as rec:
+            summarize(rec)
         try:
             rec = open_recording(path, strict=False)
         except LeadError:
