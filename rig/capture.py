@@ -347,15 +347,15 @@ class Capture:
         want += [
             (f"lidar.alternates[{i}]", p, False) for i, p in enumerate(self.rig.lidar.alternates)
         ]
-        want.append(("camera.frames", self.rig.camera.frames, self.rig.camera.topic is None))
+        want.append(("camera.frames", self.rig.camera.frames, True))
         if self.rig.gnss is not None:
             want.append(("gnss.nmea", self.rig.gnss.nmea, False))
         want += [(f"stations[{s.name}].scan", s.scan, False) for s in self.rig.stations]
         bad = []
         for key, rel, folder in want:
             p = self.path(rel)
-            # a bag may be a file or a ROS 2 folder
-            if not (p.is_dir() if folder else p.is_file() or (p.is_dir() and is_bag(p))):
+            # frames: a folder or a bag; a bag may be a file or a ROS 2 folder
+            if not (p.exists() if folder else p.is_file() or (p.is_dir() and is_bag(p))):
                 bad.append(f"{key}: {rel}")
         return bad
 

@@ -1,4 +1,5 @@
-"""Recorded Livox files (pcap, pcapng, LVX 1.0 / 1.1): reading, writing, inspecting, converting.
+"""Recorded Livox files (pcap, pcapng, LVX 1.0 / 1.1) and bags (ROS 1, ROS 2, MCAP: `rig.ros`):
+reading, writing, inspecting, converting.
 
 `open_recording(path)` opens a file with the reader its first bytes call for and returns a
 `Recording`, whose passes yield decoded packets (`chunks`), packet frames (`frames`) or fixed time
@@ -16,10 +17,10 @@ Modules, each depending only on those above it:
     lvx_reader   LvxReader: streaming frames and packages; decode_v10 for v1.0 packages
     lvx_writer   LvxWriter: datagrams into LVX 1.1 frames
     reader       Recording (the passes) over the RecordingReader protocol
-    registry     READERS (format -> recogniser and opener), detect_format, open_recording
+    registry     READERS (format -> recogniser and opener; bags: rig.ros.BagReader), open_recording
     summary      summarize: the lead-inspect summary, one batch at a time
     export       write_ply / write_las / write_csv of the real returns, streaming
-    convert      convert_recording: pcap <-> LVX bit for bit, or a point export
+    convert      convert_recording: pcap <-> LVX bit for bit, any recording to a bag, a point export
 """
 
 from rig.recording.batches import DEFAULT_FRAME_NS, PacketFrame, RecordingStats, frame_starts

@@ -314,6 +314,22 @@ class BagFile:
             store = self._stores[key] = type_store(carried, [t.msgtype], t.encoding == "ros1")
         return codec(store, t.msgtype, t.encoding)
 
+    def log_spans(self) -> dict[str, tuple[int, int]] | None:
+        """(first, last) log time of every topic with messages, from the index alone (ROS 1
+        bags); None where only reading the messages tells."""
+        if self.format != "rosbag1":
+            return None
+        out: dict[str, tuple[int, int]] = {}
+        for topic, conns in self._connections.items():
+            times = [
+                (int(entries[0].time), int(entries[-1].time))
+                for c in conns
+                if (entries := self._handle.indexes.get(c.id))
+            ]
+            if times:
+                out[topic] = (min(t[0] for t in times), max(t[1] for t in times))
+        return out
+
     # messages
 
     def messages(

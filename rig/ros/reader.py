@@ -137,18 +137,23 @@ class BagReader:
                 yield _batch(None, imu_batch(held), index)
 
     def topic_table(self) -> list[dict]:
-        """Every topic of the bag: type, message count, rate and log-time span (one pass over
-        the bag's messages, reading only their log times)."""
+        """Every topic of the bag: type, message count, rate and log-time span (a ROS 1 bag's
+        index gives the spans; other bags take a pass over their messages)."""
         first: dict[str, int] = {}
         last: dict[str, int] = {}
         with open_bag(self.path) as bag:
-            try:
-                for topic, log_ns, _ in bag.messages(list(self.topics)):
-                    first.setdefault(topic, log_ns)
-                    last[topic] = log_ns
-            except FormatError:
-                if self.strict:
-                    raise  # lenient: the times up to where the container breaks
+            spans = bag.log_spans()
+            if spans is not None:
+                first = {t: s[0] for t, s in spans.items()}
+                last = {t: s[1] for t, s in spans.items()}
+            else:
+                try:
+                    for topic, log_ns, _ in bag.messages(list(self.topics)):
+                        first.setdefault(topic, log_ns)
+                        last[topic] = log_ns
+                except FormatError:
+                    if self.strict:
+                        raise  # lenient: the times up to where the container breaks
         out = []
         for name, t in sorted(self.topics.items()):
             t0, t1 = first.get(name), last.get(name)
