@@ -31,10 +31,10 @@ def test_topics_only_for_bags(tiny, tmp_path):
     root = tmp_path / "cap"
     shutil.copytree(tiny, root)
     _with(root, lidar={"topic": "/livox/lidar"})
-    with pytest.raises(CaptureError, match="lidar.topic applies to a bag"):
+    with pytest.raises(CaptureError, match=r"lidar\.topic applies to a bag"):
         open_capture(root).open_lidar()
     _with(root, lidar={"topic": None}, camera={"topic": "/cam"})
-    with pytest.raises(CaptureError, match="camera.topic applies to a bag"):
+    with pytest.raises(CaptureError, match=r"camera\.topic applies to a bag"):
         open_capture(root).frames()
     assert "topic" not in (root / "rig.yaml").read_text().split("camera:")[0]
 
@@ -53,7 +53,7 @@ def test_a_ros2_folder_as_the_lidar_recording(tiny, tmp_path):
     assert rec.format == "rosbag2" and sum(len(p) for p in pts) == 200
     assert np.array_equal(pts[0].xyz, scans[0].xyz)
     _with(root, camera={"frames": "drive"})
-    with pytest.raises(CaptureError, match="camera.frames drive is a bag: give camera.topic"):
+    with pytest.raises(CaptureError, match=r"camera\.frames drive is a bag: give camera\.topic"):
         open_capture(root).frames()
     _with(root, camera={"topic": "/livox/lidar"})
     with pytest.raises(Exception, match="is livox_ros_driver2/msg/CustomMsg, expected"):
