@@ -144,7 +144,7 @@ class _Run:
     """Consecutive fixed-size fields of a message, read or written with one struct call. The
     layout of CDR padding depends on where the run starts (mod 8): one Struct per start."""
 
-    __slots__ = ("_structs", "names", "nodes", "prims")
+    __slots__ = ("_structs", "names", "nodes", "prims", "steps")
 
     def __init__(self, fields: list[tuple[str, Any]]) -> None:
         self.names = tuple(n for n, _ in fields)
@@ -154,6 +154,17 @@ class _Run:
             prims += _flat(f) or []
         self.prims = tuple(prims)
         self._structs: dict[tuple[int, bool, str], struct.Struct] = {}
+        # (name, primitives it takes, how to build its value: None for a primitive)
+        self.steps = tuple((n, len(_flat(f) or []), _builder(f)) for n, f in fields)
+
+    def values(self, flat: tuple) -> dict[str, Any]:
+        """The run's field values from the flat tuple of its primitives."""
+        out: dict[str, Any] = {}
+        i = 0
+        for name, width, build in self.steps:
+            out[name] = flat[i] if build is None else build(flat[i : i + width])
+            i += width
+        return out
 
     def layout(self, start_mod: int, cdr: bool, order: str) -> struct.Struct:
         key = (start_mod, cdr, order)
@@ -166,6 +177,20 @@ class _Run:
                 pos += pad + p.size
             s = self._structs[key] = struct.Struct(fmt)
         return s
+
+
+def _builder(node: Any) -> Any:
+    """A function from a fixed node's primitives (a tuple) to its value; None for a primitive.
+    Messages of primitives and primitive arrays, the common cases, take one call."""
+    if isinstance(node, Prim):
+        return None
+    if isinstance(node, Array) and isinstance(node.elem, Prim):
+        dtype = np.dtype(node.elem.kind)
+        return lambda flat: np.array(flat, dtype)
+    if isinstance(node, Msg) and all(isinstance(f, Prim) for _, f in node.fields):
+        names = tuple(n for n, _ in node.fields)
+        return lambda flat: dict(zip(names, flat))
+    return lambda flat: _build(node, flat, 0)[0]
 
 
 def _build(node: Any, flat: tuple, i: int) -> tuple[Any, int]:
@@ -351,11 +376,8 @@ class Codec:
             if isinstance(step, _Run):
                 s = step.layout(r.pos % MAX_ALIGN, self.cdr, r.order)
                 at = r.need(s.size, f"{self.msgtype}.{step.names[0]}")
-                flat = s.unpack_from(r.buf, at)
                 r.pos += s.size
-                i = 0
-                for name, f in zip(step.names, step.nodes):
-                    out[name], i = _build(f, flat, i)
+                out.update(step.values(s.unpack_from(r.buf, at)))
             else:
                 name, f = step
                 out[name] = self._value(f, r, f"{self.msgtype}.{name}")

@@ -65,9 +65,16 @@ class PointMessage:
 def _points(
     xyz: np.ndarray, reflectivity: np.ndarray, tag: np.ndarray, t: np.ndarray
 ) -> LidarPoints:
-    xyz = np.asarray(xyz, np.float32)
-    finite = np.isfinite(xyz).all(axis=1)
-    valid = finite & (xyz != 0).any(axis=1)
+    xyz = np.ascontiguousarray(xyz, np.float32)
+    # A point is a return unless all three coordinates are +-0 (bit-wise, one pass per column
+    # rather than a slow axis-1 reduction) or one is not finite.
+    bits = xyz.view(np.int32)
+    nonzero = bits[:, 0] | bits[:, 1]
+    nonzero |= bits[:, 2]
+    nonzero &= 0x7FFFFFFF
+    valid = nonzero != 0
+    if not np.isfinite(xyz.sum(dtype=np.float64)):
+        valid &= np.isfinite(xyz).all(axis=1)
     if not valid.all():
         xyz = xyz.copy()
         xyz[~valid] = 0.0
