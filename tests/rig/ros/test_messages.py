@@ -48,7 +48,7 @@ def test_bayer_encodings(enc, pattern):
     assert np.array_equal(
         image_pixels(_image("mono8", mosaic8), pattern), demosaic(mosaic8, pattern)
     )
-    with pytest.raises(CameraError, match="camera.bayer says"):
+    with pytest.raises(CameraError, match=r"camera\.bayer says"):
         image_pixels(_image(enc + "8", mosaic8), "RG" if pattern != "RG" else "BG")
     # what the writer makes of a mosaic comes back the same
     msg = image_msg(5, mosaic8, True, pattern)
