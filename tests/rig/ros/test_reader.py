@@ -167,3 +167,28 @@ def test_frames_are_the_point_messages(tmp_path):
     # IMU samples come out in time order with the points: none is late for a 50 ms sweep
     assert rec.stats.late_imu == 0 and rec.stats.late_points == 0
     assert sum(len(s.imu) for s in sweeps) == 60
+
+
+def test_mcap_of_ros1_messages(tmp_path):
+    """`mcap convert` of a ROS 1 bag: ros1msg schemas and ROS 1 serialisation in an MCAP file."""
+    from mcap.writer import Writer
+
+    from tests.rig.ros.conftest import custom_msg
+
+    ts = store(True)
+    msgtype = "livox_ros_driver/msg/CustomMsg"
+    scans = _scans(2)
+    path = tmp_path / "ros1.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros1")
+        text = ts.generate_msgdef(msgtype)[0]
+        schema = w.register_schema("livox_ros_driver/CustomMsg", "ros1msg", text.encode())
+        channel = w.register_channel("/livox/lidar", "ros1", schema)
+        for s in scans:
+            data = ts.serialize_ros1(custom_msg(ts, True, s, "livox_ros_driver"), msgtype)
+            w.add_message(channel, log_time=int(s.t_ns[-1]), data=bytes(data), publish_time=0)
+        w.finish()
+    pts, _ = _read(path)
+    assert np.array_equal(pts.timestamp_ns, np.concatenate([s.t_ns for s in scans]))
+    assert np.array_equal(pts.xyz, np.concatenate([s.xyz for s in scans]))
