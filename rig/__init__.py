@@ -14,6 +14,8 @@ Modules and subpackages (`import rig` loads none of them):
     association  camera frames matched with the LiDAR points around their stamps
     nmea         NMEA RMC fixes, speed tracks and the distance driven
     recording    recorded Livox files (pcap, pcapng, LVX): read, write, inspect, convert
+    ros          ROS 1 / ROS 2 bags and MCAP without ROS: Livox points, IMU, images, GNSS
+    foxglove     MCAP views of a calibration or a dataset sample in Foxglove's schemas
     live         a live sensor: control protocol, UDP receiver, GNSS time sync, recording
     sim          the rig simulator: a procedural street as a capture with its ground truth
 """
@@ -25,12 +27,14 @@ __all__ = [
     "charuco",
     "errors",
     "files",
+    "foxglove",
     "frames",
     "geometry",
     "live",
     "livox",
     "nmea",
     "recording",
+    "ros",
     "settings",
     "sim",
     "timebase",
