@@ -16,6 +16,7 @@ import os
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -139,7 +140,7 @@ def _decode_raw(data: bytes, path: Path, fmt: RawFormat | None) -> np.ndarray:
     return img.astype(np.uint16 if fmt.bits > 8 else np.uint8)
 
 
-def _decode_encoded(data: bytes, path: Path) -> np.ndarray:
+def _decode_encoded(data: bytes, path: Path | str) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CameraError(f"{path}: not a readable image (corrupt or truncated?)")
@@ -150,7 +151,7 @@ def _decode_encoded(data: bytes, path: Path) -> np.ndarray:
     return img
 
 
-def _to_rgb(img: np.ndarray, path: Path) -> np.ndarray:
+def _to_rgb(img: np.ndarray, path: Path | str) -> np.ndarray:
     if img.ndim == 2:
         return img
     if img.shape[2] == 3:
@@ -158,6 +159,19 @@ def _to_rgb(img: np.ndarray, path: Path) -> np.ndarray:
     if img.shape[2] == 4:
         return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     raise CameraError(f"{path}: expected 1, 3 or 4 channels, found {img.shape[2]}")
+
+
+def decode_image(data: bytes, source: str, bayer: str | None = None) -> np.ndarray:
+    """Decode PNG / TIFF / JPEG bytes (`source` names them in errors): (H, W, 3) RGB or (H, W)
+    grey, uint8 or uint16; `bayer` demosaics a single-channel mosaic."""
+    img = _decode_encoded(data, source)
+    if bayer is None:
+        return _to_rgb(img, source)
+    if img.ndim != 2:
+        raise CameraError(
+            f"{source}: expected a single-channel Bayer mosaic, found {img.shape[2]} channels"
+        )
+    return demosaic(img, bayer)
 
 
 def read_image(
@@ -207,9 +221,59 @@ class CameraFrame:
     raw_format: RawFormat | None = None
     size: tuple[int, int] | None = None
 
+    @property
+    def stem(self) -> str:
+        return self.path.stem
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def key(self) -> str:
+        """Identifies the frame among every capture's frames: its file."""
+        return str(self.path)
+
     def image(self) -> np.ndarray:
         """(H, W, 3) RGB or (H, W) grey, uint8 or uint16 (see `read_image`)."""
         return read_image(self.path, self.bayer, self.raw_format, self.size)
+
+
+class Frame(Protocol):
+    """A camera frame wherever it lies: a file (`CameraFrame`) or a bag message
+    (`rig.ros.frames.BagFrame`). stem: its name without suffix (`frame_000012`); name: what
+    messages call it; key: unique among every capture's frames."""
+
+    @property
+    def timestamp_ns(self) -> int: ...
+
+    @property
+    def bayer(self) -> str | None: ...
+
+    @property
+    def stem(self) -> str: ...
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def key(self) -> str: ...
+
+    def image(self) -> np.ndarray: ...
+
+
+class Frames(Protocol):
+    """A capture's camera frames in time order: a `FrameFolder` or `rig.ros.frames.BagFrames`.
+    timestamps_ns: (F,) int64, camera clock."""
+
+    timestamps_ns: np.ndarray
+    bayer: str | None
+
+    def __len__(self) -> int: ...
+
+    def frame(self, i: int) -> Frame: ...
+
+    def load(self, i: int) -> np.ndarray: ...
 
 
 def _parse_timestamps(folder: Path) -> tuple[list[str], np.ndarray]:
