@@ -39,7 +39,7 @@ from dataset.errors import DatasetError
 from rig.camera import Intrinsics
 from rig.errors import CameraError
 from rig.files import atomic_write
-from rig.frames import MAX_IMAGE_PIXELS, decode_image
+from rig.frames import MAX_IMAGE_PIXELS, checked_imdecode
 from rig.settings import validation_message
 
 FORMAT_NAME = "lead-dataset"
@@ -203,9 +203,9 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 
 
 def _decoded(path: Path, flags: int) -> np.ndarray:
-    """An image file decoded by OpenCV, its header checked first (`rig.frames.decode_image`)."""
+    """An image file decoded by OpenCV, its header checked first (`rig.frames.checked_imdecode`)."""
     try:
-        return decode_image(path.read_bytes(), path, flags)
+        return checked_imdecode(path.read_bytes(), path, flags)
     except FileNotFoundError:
         raise StoreError(f"{path}: no such image file") from None
     except CameraError as err:

@@ -100,7 +100,7 @@ class OutputFile:
         return self
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, *_: object
+        self, exc_type: type[BaseException] | None, exc: BaseException | None = None, *_: object
     ) -> None:
         if exc_type is None:
             self.commit()

@@ -17,6 +17,7 @@ import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -198,7 +199,7 @@ def _tiff_declared(data: bytes) -> tuple[int, int, int, int | None] | None:
     return w, h, nbytes, ratio
 
 
-def check_declared_size(data: bytes, path: Path, size: tuple[int, int] | None = None) -> None:
+def check_declared_size(data: bytes, path: Path | str, size: tuple[int, int] | None = None) -> None:
     """Refuse an image whose header declares more pixels than `MAX_IMAGE_PIXELS`, more than its
     bytes can hold, or another size than `size` = (width, height), before it is decoded."""
     declared = declared_image(data)
@@ -219,8 +220,11 @@ def check_declared_size(data: bytes, path: Path, size: tuple[int, int] | None = 
         raise CameraError(f"{path}: expected a {size[0]}x{size[1]} image, found {w}x{h}")
 
 
-def decode_image(
-    data: bytes, path: Path, flags: int = cv2.IMREAD_UNCHANGED, size: tuple[int, int] | None = None
+def checked_imdecode(
+    data: bytes,
+    path: Path | str,
+    flags: int = cv2.IMREAD_UNCHANGED,
+    size: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """OpenCV's decoding of an encoded image, its header checked first (`check_declared_size`);
     CameraError for an empty, unreadable or oversized file."""
@@ -236,8 +240,10 @@ def decode_image(
     return img
 
 
-def _decode_encoded(data: bytes, path: Path, size: tuple[int, int] | None) -> np.ndarray:
-    img = decode_image(data, path, cv2.IMREAD_UNCHANGED, size)
+def _decode_encoded(
+    data: bytes, path: Path | str, size: tuple[int, int] | None = None
+) -> np.ndarray:
+    img = checked_imdecode(data, path, cv2.IMREAD_UNCHANGED, size)
     if img.dtype not in (np.uint8, np.uint16):
         raise CameraError(f"{path}: expected 8- or 16-bit pixels, found {img.dtype}")
     if img.ndim == 3 and img.shape[2] == 1:
@@ -245,7 +251,7 @@ def _decode_encoded(data: bytes, path: Path, size: tuple[int, int] | None) -> np
     return img
 
 
-def _to_rgb(img: np.ndarray, path: Path) -> np.ndarray:
+def _to_rgb(img: np.ndarray, path: Path | str) -> np.ndarray:
     if img.ndim == 2:
         return img
     if img.shape[2] == 3:
@@ -253,6 +259,19 @@ def _to_rgb(img: np.ndarray, path: Path) -> np.ndarray:
     if img.shape[2] == 4:
         return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     raise CameraError(f"{path}: expected 1, 3 or 4 channels, found {img.shape[2]}")
+
+
+def decode_image(data: bytes, source: str, bayer: str | None = None) -> np.ndarray:
+    """Decode PNG / TIFF / JPEG bytes (`source` names them in errors): (H, W, 3) RGB or (H, W)
+    grey, uint8 or uint16; `bayer` demosaics a single-channel mosaic."""
+    img = _decode_encoded(data, source)
+    if bayer is None:
+        return _to_rgb(img, source)
+    if img.ndim != 2:
+        raise CameraError(
+            f"{source}: expected a single-channel Bayer mosaic, found {img.shape[2]} channels"
+        )
+    return demosaic(img, bayer)
 
 
 def read_image(
@@ -303,9 +322,61 @@ class CameraFrame:
     raw_format: RawFormat | None = None
     size: tuple[int, int] | None = None
 
+    @property
+    def stem(self) -> str:
+        return self.path.stem
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def key(self) -> str:
+        """Identifies the frame among every capture's frames: its file."""
+        return str(self.path)
+
     def image(self) -> np.ndarray:
         """(H, W, 3) RGB or (H, W) grey, uint8 or uint16 (see `read_image`)."""
         return read_image(self.path, self.bayer, self.raw_format, self.size)
+
+
+class Frame(Protocol):
+    """A camera frame wherever it lies: a file (`CameraFrame`) or a bag message
+    (`rig.ros.frames.BagFrame`). stem: its name without suffix (`frame_000012`); name: what
+    messages call it; key: unique among every capture's frames."""
+
+    @property
+    def timestamp_ns(self) -> int: ...
+
+    @property
+    def bayer(self) -> str | None: ...
+
+    @property
+    def stem(self) -> str: ...
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def key(self) -> str: ...
+
+    def image(self) -> np.ndarray: ...
+
+
+class Frames(Protocol):
+    """A capture's camera frames in time order: a `FrameFolder` or `rig.ros.frames.BagFrames`.
+    timestamps_ns: (F,) int64, camera clock."""
+
+    timestamps_ns: np.ndarray
+    bayer: str | None
+
+    def __len__(self) -> int: ...
+
+    def frame(self, i: int) -> Frame: ...
+
+    def load(self, i: int) -> np.ndarray: ...
+
+    def check_size(self, size: tuple[int, int], what: str) -> None: ...
 
 
 def _parse_timestamps(folder: Path) -> tuple[list[str], np.ndarray]:

@@ -181,7 +181,7 @@ def tiny_capture(root: Path, stamp: str = "1000") -> Path:
         ("intrinsics", "the frames are 8x6 pixels (a.png), rig.yaml's camera.intrinsics are for "
                        "40000x30000"),
         ("rig.yaml", "rig.yaml: no such file"),
-        ("recording", "expected a pcap, pcapng or LVX file, got 'l.pcap'"),
+        ("recording", "got 'l.pcap' starting with 00 00 00"),
     ],
 )  # fmt: skip
 def test_a_refused_build_leaves_no_dataset_folder(tmp_path, capsys, damage, message):
