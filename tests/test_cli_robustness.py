@@ -61,6 +61,15 @@ def test_an_alias_bomb_config_is_refused_at_once(tmp_path, capsys, main, prog, a
     assert "expands to more than 1,000,000 nodes" in message and "lol" not in message
 
 
+def test_a_ros2_bag_whose_metadata_is_an_alias_bomb_is_refused_at_once(tmp_path, capsys):
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    alias_bomb(bag / "metadata.yaml")
+    assert cli.inspect_main([str(bag)]) == 2
+    message = one_line_error(capsys, "lead-inspect")
+    assert "metadata.yaml: the YAML expands to more than 1,000,000 nodes" in message
+
+
 # --- datasets and checkpoints with bad values (3, 8, 10) --------------------------------------
 
 
@@ -241,12 +250,17 @@ def test_a_full_disk_fails_a_build_that_resumes_to_the_clean_dataset(small_disk,
 
 def test_a_full_disk_is_one_line_and_exit_1_for_every_writer(small_disk, ds, model_pt, tmp_path,
                                                              capsys):  # fmt: skip
+    from dataset.store import read_manifest
+
     pcap = tmp_path / "in.pcap"
     payloads = make_packets(2, 200, seed=3).payloads()
     pcap.write_bytes(pcap_file([(1000 + i, udp_frame(p)) for i, p in enumerate(payloads)]))
     disk = small_disk.path
     runs = {
         "lead-convert": (cli.convert_main, [str(pcap), str(disk / "x.ply")]),
+        "lead-convert ROS 1": (cli.convert_main, [str(pcap), str(disk / "x.bag")]),
+        "lead-convert MCAP": (cli.convert_main, [str(pcap), str(disk / "x.mcap")]),
+        "lead-convert ROS 2": (cli.convert_main, [str(pcap), str(disk / "x")]),
         "lead-simulate": (cli.simulate_main, [str(disk / "sim"), "--preset", "tiny"]),
         "lead-train": (cli.train_main, [str(ds), "--out", str(disk / "run"), "--config",
                                         str(micro_yaml(tmp_path / "m.yaml"))]),
@@ -254,17 +268,19 @@ def test_a_full_disk_is_one_line_and_exit_1_for_every_writer(small_disk, ds, mod
     }  # fmt: skip
     for prog, (main, argv) in runs.items():
         assert main(argv) == 1, prog
-        assert "No space left on device" in one_line_error(capsys, prog)
+        assert "No space left on device" in one_line_error(capsys, prog.split()[0])
         assert os.listdir(disk) == [], f"{prog} left {os.listdir(disk)}"
     from tests.dataset.test_kitti import make_kitti_tree
 
     kitti, _ = make_kitti_tree(tmp_path / "kitti", n_frames=2)
     runs["lead-build-dataset"] = (cli.build_dataset_main, ["--kitti", str(kitti), "--out",
                                                            str(disk / "ds")])  # fmt: skip
+    sample = read_manifest(ds)[0].id  # an MCAP of one sample is smaller than the disk
+    runs["lead-export"] = (cli.export_main, [str(ds), str(disk / "x.mcap"), "--sample", sample])
     small_disk.read_only()  # a path that cannot be used: bad input
     for prog, (main, argv) in runs.items():
         assert main(argv) == 2, prog
-        assert "Read-only file system" in one_line_error(capsys, prog)
+        assert "Read-only file system" in one_line_error(capsys, prog.split()[0])
 
 
 # --- signals (2: lead-record in tests/test_cli_record.py) -------------------------------------

@@ -194,9 +194,13 @@ class BagFile:
         else:
             path = self.path.parent if self.path.name == "metadata.yaml" else self.path
             if path.is_dir():
+                # read through the one settings loader first: alias expansion is bounded there
+                from rig.settings import read_yaml  # pydantic and yaml: only for ROS 2 folders
+
+                meta = read_yaml(path / "metadata.yaml", FormatError)
                 reader = _rosbag2_folder(path)
                 reader.open()
-                self.version = _rosbag2_version(path)
+                self.version = _rosbag2_version(meta)
             else:  # a bare .db3, whatever its suffix
                 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
@@ -381,11 +385,10 @@ class BagFile:
         self.close()
 
 
-def _rosbag2_version(folder: Path) -> str:
-    import yaml
-
+def _rosbag2_version(meta: Any) -> str:
+    """The version and storage a ROS 2 bag's metadata.yaml (parsed) names."""
     try:
-        info = yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        info = meta["rosbag2_bagfile_information"]
         return f"{info['version']}, {info['storage_identifier']} storage"
     except Exception:  # rosbags has read it already; the version is only for the summary
         return "unknown"

@@ -10,13 +10,15 @@ step); each topic's log times must not decrease.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from rig.errors import FormatError
-from rig.files import OutputFile, temp_path
+from rig.files import OutputError, OutputFile, temp_path
 from rig.ros.codec import Codec, codec
 from rig.ros.definitions import known_types
 
@@ -79,7 +81,12 @@ class BagWriter:
             self._tmp.mkdir()
             plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
             self._writer = Writer2(self._tmp / self.path.name, version=9, storage_plugin=plugin)
-            self._writer.open()
+            try:
+                with _full_database(self.path):
+                    self._writer.open()
+            except BaseException:
+                self._discard_temp()
+                raise
         return self
 
     def add_topic(self, topic: str, msgtype: str) -> None:
@@ -113,27 +120,35 @@ class BagWriter:
             self._writer.write(handle, log_ns, data)
         self.counts[topic] += 1
 
-    def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None = None, *_: object
+    ) -> None:
         if exc_type is not None:
             self._abort()
+            if _disk_full(exc):
+                raise _full_disk_error(self.path) from exc
             return
         try:
-            if self.kind == "mcap":
-                self._writer.finish()
-                assert self._out is not None
-                self._out.__exit__(None)
-            elif self.kind == "rosbag1":
-                self._writer.close()
-                os.replace(self._tmp, self.path)
-            else:
-                self._writer.close()
-                if self.path.exists():
-                    shutil.rmtree(self.path) if self.path.is_dir() else self.path.unlink()
-                (self._tmp / self.path.name).rename(self.path)
-                self._tmp.rmdir()
+            with _full_database(self.path):
+                self._finish()
         except BaseException:
             self._abort()
             raise
+
+    def _finish(self) -> None:
+        if self.kind == "mcap":
+            self._writer.finish()
+            assert self._out is not None
+            self._out.__exit__(None)
+        elif self.kind == "rosbag1":
+            self._writer.close()
+            os.replace(self._tmp, self.path)
+        else:
+            self._writer.close()
+            if self.path.exists():
+                shutil.rmtree(self.path) if self.path.is_dir() else self.path.unlink()
+            (self._tmp / self.path.name).rename(self.path)
+            self._tmp.rmdir()
 
     def _abort(self) -> None:
         if self.kind == "mcap":
@@ -149,3 +164,28 @@ class BagWriter:
             shutil.rmtree(self._tmp, ignore_errors=True)
         else:
             self._tmp.unlink(missing_ok=True)
+
+
+def _disk_full(err: BaseException | None) -> bool:
+    """sqlite's "database or disk is full" (a ROS 2 bag's storage), raised by rosbags' writer."""
+    import sqlite3
+
+    return isinstance(err, sqlite3.Error) and getattr(err, "sqlite_errorcode", None) == (
+        sqlite3.SQLITE_FULL
+    )
+
+
+def _full_disk_error(path: Path) -> OutputError:
+    """The OutputError of a full disk naming the bag, as every other writer's."""
+    return OutputError.of(path, OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)))
+
+
+@contextlib.contextmanager
+def _full_database(path: Path) -> Iterator[None]:
+    """A full disk under sqlite as `_full_disk_error`."""
+    try:
+        yield
+    except Exception as err:
+        if not _disk_full(err):
+            raise
+        raise _full_disk_error(path) from err
