@@ -39,7 +39,7 @@ from dataset.errors import DatasetError
 from rig.camera import Intrinsics
 from rig.errors import CameraError
 from rig.files import atomic_write
-from rig.frames import MAX_IMAGE_PIXELS, checked_imdecode
+from rig.frames import check_declared_size, checked_imdecode
 from rig.settings import validation_message
 
 FORMAT_NAME = "lead-dataset"
@@ -99,14 +99,17 @@ def read_depth(path: str | os.PathLike) -> np.ndarray:
     that is not finite or is negative."""
     path = Path(path)
     try:
-        with tifffile.TiffFile(path) as tif:
-            page = tif.pages.first
-            _check_declared_depth(path, page.shape, page.dtype, int(page.compression))
-            d = page.asarray()
+        data = path.read_bytes()
     except FileNotFoundError:
         raise StoreError(f"{path}: no such depth file") from None
-    except StoreError:
-        raise
+    except IsADirectoryError:
+        raise StoreError(f"{path}: expected a depth map file, got a folder") from None
+    try:
+        check_declared_size(data, path)  # before tifffile allocates what the header declares
+    except CameraError as err:
+        raise StoreError(str(err)) from None
+    try:
+        d = tifffile.imread(io.BytesIO(data))
     except Exception as err:  # tifffile raises many kinds on corrupt files
         raise StoreError(f"{path}: not a readable TIFF depth map ({_one_line(err)})") from err
     if d.size == 0:
@@ -116,23 +119,6 @@ def read_depth(path: str | os.PathLike) -> np.ndarray:
             f"{path}: expected a single-channel float32 depth map, got {d.dtype} {d.shape}"
         )
     return _check_depth(d, str(path))
-
-
-def _check_declared_depth(path: Path, shape, dtype, compression: int) -> None:
-    """The page's declared size against the image maximum and what the file can hold."""
-    pixels = int(np.prod(shape, dtype=np.int64))
-    if pixels > MAX_IMAGE_PIXELS:
-        raise StoreError(
-            f"{path}: the header declares {pixels:,} pixels, more than the "
-            f"{MAX_IMAGE_PIXELS:,} a depth map may have"
-        )
-    ratio = {1: 1, 8: 1032, 32946: 1032}.get(compression)  # none, deflate: the most they expand
-    have = path.stat().st_size
-    if ratio is not None and pixels * np.dtype(dtype).itemsize > ratio * have:
-        raise StoreError(
-            f"{path}: the header declares {shape} {dtype} pixels, more than its {have:,} bytes "
-            "can hold (truncated?)"
-        )
 
 
 def _one_line(err: Exception) -> str:

@@ -85,7 +85,7 @@ def test_read_depth_checks_the_declared_size_before_decoding(tmp_path):
     with tifffile.TiffFile(tmp_path / "big.tif", mode="r+b") as tif:
         for name in ("ImageWidth", "ImageLength", "RowsPerStrip"):
             tif.pages.first.tags[name].overwrite(1 << 14)
-    with pytest.raises(StoreError, match=r"declares 268,435,456 pixels, more than the"):
+    with pytest.raises(StoreError, match=r"declares 16384x16384 pixels, more than the"):
         store.read_depth(tmp_path / "big.tif")
     tifffile.imwrite(tmp_path / "cut.tif", _depth(shape=(400, 600)))
     data = (tmp_path / "cut.tif").read_bytes()
