@@ -134,3 +134,16 @@ class BagFrames:
 
     def load(self, i: int) -> np.ndarray:
         return self.frame(i).image()
+
+    def check_size(self, size: tuple[int, int], what: str) -> None:
+        """CameraError unless the first frame is `size` = (width, height) pixels, as
+        `FrameFolder.check_size`; here the frame is decoded (a message's header is its pixels;
+        compressed ones have their declared size checked before decoding)."""
+        if not len(self):
+            return
+        h, w = self.load(0).shape[:2]
+        if (w, h) != (int(size[0]), int(size[1])):
+            raise CameraError(
+                f"{self.path.name}: {self.topic}: the frames are {w}x{h} pixels "
+                f"({self.frame(0).stem}), {what} {size[0]}x{size[1]}"
+            )
