@@ -1103,8 +1103,10 @@ def calibrate_main(argv: Sequence[str] | None = None) -> int:
         "Align every TLS station of a capture: the Tele-15 points of the station's window\n"
         "(accumulated; deskewed with KISS-ICP odometry where the vehicle moved) are registered\n"
         "to its scan by coarse-to-fine point-to-plane ICP from rig.yaml's guess (global FPFH +\n"
-        "RANSAC registration where that fails), then judged: fitness, inlier RMSE, overlap and\n"
-        "the conditioning of the point-to-plane system. Writes CAPTURE/calibration.yaml (a\n"
+        "RANSAC registration where that fails), then judged against what the scan shows: the\n"
+        "aligned points must lie where the scanner's rays stopped (consistency), the residual\n"
+        "must be what both sensors' noise makes it, and the point-to-plane system must be well\n"
+        "conditioned. Writes CAPTURE/calibration.yaml (a\n"
         "rejected station gets its verdict, never a transform) and CAPTURE/qa/*.png (the scan\n"
         "over a camera frame, residual histograms). Exit status: 0 when every station is\n"
         "accepted, 1 when one is rejected, 2 on bad input (nothing written).",
@@ -1247,15 +1249,16 @@ def _print_calibrate_summary(report: dict, paths) -> None:
 
     console = Console()
     table = Table(title=f"lead-calibrate {report['capture']}")
-    for col in ("station", "verdict", "method", "fitness", "RMSE mm", "overlap", "condition"):
+    cols = ("station", "verdict", "method", "consistency", "explained", "RMSE mm", "condition")
+    for col in cols:
         table.add_column(
             col, justify="left" if col in ("station", "verdict", "method") else "right"
         )
     for s in report["stations"]:
         rmse = "-" if s["inlier_rmse_m"] is None else f"{s['inlier_rmse_m'] * 1000:.1f}"
         table.add_row(
-            s["name"], s["verdict"], s["method"], f"{s['fitness']:.3f}", rmse,
-            f"{s['overlap']:.3f}", f"{s['condition']:.1e}",
+            s["name"], s["verdict"], s["method"], f"{s['consistency']:.3f}",
+            f"{s['explained']:.3f}", rmse, f"{s['condition']:.1e}",
         )  # fmt: skip
     console.print(table)
     for s in report["stations"]:

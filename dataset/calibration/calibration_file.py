@@ -54,6 +54,13 @@ class QualityEntry(_Strict):
     """The figures of `dataset.calibration.quality.Quality` (lengths in metres, angles in
     degrees)."""
 
+    # of the MEMS points the scan's rays reach, the fraction lying where they stopped; the
+    # counts of points explained, contradicted (the scanner saw through them) and hidden
+    consistency: float
+    explained: int
+    contradicted: int
+    hidden: int
+    scan_step_deg: float  # the scan's angular step, measured from it
     fitness: float
     inlier_rmse_m: float | None  # None: no correspondence at all
     overlap: float

@@ -120,19 +120,36 @@ class GlobalConfig(BaseModel):
 
 
 class QualityThresholds(BaseModel):
-    """What an accepted station must show. Lengths in metres."""
+    """What an accepted station must show. Lengths in metres.
+
+    The checks follow what the scan can show (`dataset.calibration.rays`), not fixed fitness
+    figures: the MEMS points the scanner's rays pass through or stop at must mostly be where
+    the rays stopped, and the residual must be what both sensors' noise makes it."""
 
     model_config = _STRICT
 
-    # fitness: MEMS points (last-level voxels) with a TLS point within fitness_distance_m; the
-    # distance is longer than the last ICP stage's so a sparse scan still scores fairly
-    min_fitness: float = Field(default=0.4, ge=0, le=1)
+    # the sensors' range noise (1 sigma; Tele-15 and VZ-2000 datasheets): the residual a
+    # correct alignment leaves is their combination, sqrt(mems^2 + tls^2)
+    mems_sigma_m: float = Field(default=0.02, gt=0)
+    tls_sigma_m: float = Field(default=0.005, gt=0)
+    # a point is explained when it lies within this many combined sigmas of where the scan's
+    # rays around its direction stopped
+    ray_sigmas: float = Field(default=3.0, gt=0)
+    # explained / (explained + contradicted) at least this: moving objects, vegetation and
+    # thin structures between the scan's rays contradict a correct alignment only here and
+    # there; another street or a pose off by a degree is contradicted on a quarter or more
+    min_consistency: float = Field(default=0.85, ge=0, le=1)
+    # the points judged by the rays (an even subset of the last level), and how many of them
+    # must be explained: too few say nothing whatever their fraction
+    ray_points: int = Field(default=20_000, ge=100)
+    min_explained: int = Field(default=200, ge=1)
+    max_rmse_sigmas: float = Field(default=2.5, gt=0)  # inlier RMSE <= this x combined sigma
+    # fitness and overlap are reported (not judged): fitness counts last-level MEMS points
+    # with a TLS point within fitness_distance_m; overlap the occupied voxels holding a point
+    # with a TLS neighbour within overlap_distance_m + range x twice the scan's angular step
     fitness_distance_m: float = Field(default=0.5, gt=0)
-    max_inlier_rmse_m: float = Field(default=0.05, gt=0)
-    min_overlap: float = Field(default=0.3, ge=0, le=1)
     overlap_voxel_m: float = Field(default=1.0, gt=0)
     overlap_distance_m: float = Field(default=0.3, gt=0)
-    overlap_angle_deg: float = Field(default=0.5, ge=0, lt=10)  # + range x tan(this)
     # smallest / largest eigenvalue of the point-to-plane normal matrix, rotations scaled by
     # condition_length_m: 5 mm per 0.01 degree (the accuracy asked), so that a step of one
     # tolerance costs alike in every direction
@@ -141,6 +158,11 @@ class QualityThresholds(BaseModel):
     # the last stage, rerun from its own result, must move less than this (converged)
     settle_m: float = Field(default=0.001, gt=0)
     settle_deg: float = Field(default=0.002, gt=0)
+
+    @property
+    def sigma_m(self) -> float:
+        """The combined range noise of both sensors (1 sigma, metres)."""
+        return float((self.mems_sigma_m**2 + self.tls_sigma_m**2) ** 0.5)
 
 
 class RegistrationConfig(BaseModel):

@@ -19,7 +19,7 @@ import numpy as np
 
 from dataset.calibration.config import GlobalConfig, RegistrationConfig
 from dataset.calibration.icp import Bound, Pyramid, coarse_levels, crop_around, point_cloud
-from dataset.calibration.quality import Attempt, attempt
+from dataset.calibration.quality import Attempt, Scan, attempt
 from dataset.errors import AlignmentError
 from rig.geometry import rotation_angle_deg, translation_error_m
 
@@ -74,7 +74,7 @@ def _features(points: np.ndarray, voxel: float, cfg: GlobalConfig) -> tuple[Poin
 def global_attempts(
     pyramid: Pyramid,
     source: np.ndarray,
-    target: np.ndarray,
+    scan: Scan,
     T0: np.ndarray | None,
     cfg: RegistrationConfig,
 ) -> list[Attempt]:
@@ -83,6 +83,7 @@ def global_attempts(
     search is confined to its stated error (`GlobalConfig.initial_error_*`): in a street that
     repeats itself, a far-away stretch can fit as well as the right one."""
     g = cfg.global_
+    target = scan.points
     guess = None
     if T0 is not None:
         guess = Bound(T0, g.initial_error_m, g.initial_error_deg, cfg.bound_factor, 1)
@@ -100,7 +101,7 @@ def global_attempts(
     attempts = []
     for bound in starts:
         with contextlib.suppress(AlignmentError):
-            a = attempt(pyramid, source, levels, target, bound, cfg, "global")
+            a = attempt(pyramid, source, levels, target, bound, scan, cfg, "global")
             if guess is not None and not guess.holds(a.T_tls_lidar):
                 a = replace(a, reasons=(*a.reasons, "left the initial error bound"))
             attempts.append(a)

@@ -1,6 +1,8 @@
-"""Whether to trust a registration: fitness, point-to-plane inlier RMSE, overlap, the
-conditioning of the point-to-plane system at the solution (a flat wall leaves directions
-unconstrained), whether the last ICP stage has settled, and the verdict on them.
+"""Whether to trust a registration: what the scan's rays say about the aligned MEMS points
+(`dataset.calibration.rays`: explained, contradicted, hidden), the point-to-plane inlier RMSE
+against both sensors' noise, the conditioning of the point-to-plane system at the solution (a
+flat wall leaves directions unconstrained), whether the last ICP stage has settled, and the
+verdict on them. Fitness and overlap are reported beside them.
 
 `attempt` refines one start (`dataset.calibration.icp.coarse_to_fine`) and judges it.
 """
@@ -29,6 +31,7 @@ from dataset.calibration.icp import (
     point_cloud,
     with_normals,
 )
+from dataset.calibration.rays import RayCheck, angular_step, ray_check
 from rig.geometry import invert, rotation_angle_deg, transform_points, translation_error_m
 
 
@@ -56,10 +59,13 @@ class Quality:
     """fitness: fraction of last-level MEMS points with a TLS point within the fitness distance.
     inlier_rmse_m: RMS point-to-plane residual of the last stage's correspondences. overlap:
     fraction of the MEMS cloud's occupied voxels holding a point with a TLS neighbour within the
-    overlap distance.
+    overlap distance. rays: what the scan's rays say about (a subset of) the last-level MEMS
+    points. scan_step_deg: the scan's angular step, measured from it.
     residuals_m: (K,) signed point-to-plane residuals of the last-stage inliers."""
 
     fitness: float
+    rays: RayCheck
+    scan_step_deg: float
     inlier_rmse_m: float
     overlap: float
     conditioning: Conditioning
@@ -71,6 +77,19 @@ class Quality:
 
 
 # --- the figures ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Scan:
+    """The whole TLS scan a station is judged against: points (M, 3) metres, tls frame (the
+    scanner at the origin), and its angular step (radians, `rays.angular_step`)."""
+
+    points: np.ndarray
+    step_rad: float
+
+    @classmethod
+    def of(cls, points: np.ndarray) -> Scan:
+        return cls(points, angular_step(points))
 
 
 def _correspondences(
@@ -149,18 +168,18 @@ def overlap(
     T_tls_lidar: np.ndarray,
     voxel_m: float,
     distance_m: float,
-    angle_deg: float,
+    step_rad: float,
 ) -> float:
     """Fraction of the source's occupied `voxel_m` voxels holding a point with a TLS neighbour
-    within `distance_m + range * tan(angle_deg)` (a scanner samples by angle: far surfaces are
-    sparser); independent of how densely the MEMS sampled each region.
+    within `distance_m + range * tan(2 step_rad)` (a scanner samples by angle: far surfaces
+    are sparser); independent of how densely the MEMS sampled each region.
 
     tree: a scipy cKDTree over the TLS points (tls frame).
     """
     src = np.asarray(point_cloud(source_lidar).voxel_down_sample(distance_m / 2).points)
     if len(src) == 0:
         return 0.0
-    reach = distance_m + np.linalg.norm(src, axis=1) * math.tan(math.radians(angle_deg))
+    reach = distance_m + np.linalg.norm(src, axis=1) * math.tan(2 * step_rad)
     pts = transform_points(T_tls_lidar, src)
     d, _ = tree.query(pts, k=1, distance_upper_bound=float(reach.max()), workers=-1)
     keys = np.floor(pts / voxel_m).astype(np.int64)
@@ -183,6 +202,7 @@ def evaluate(
     stages: Sequence[IcpStage],
     T_tls_lidar: np.ndarray,
     source_lidar: np.ndarray,
+    scan: Scan,
     cfg: RegistrationConfig,
 ) -> Quality:
     """Quality figures at a solution (see `Quality`), including the settle check."""
@@ -201,8 +221,16 @@ def evaluate(
         R_lidar_tls = invert(T_tls_lidar)[:3, :3]
         cond = conditioning(p, n, residuals, weights, R_lidar_tls, cfg.quality.condition_length_m)
         rmse = float(np.sqrt(np.mean(residuals**2)))
+    src = np.asarray(level.source.points)
+    if len(src) > t.ray_points:
+        src = src[np.linspace(0, len(src) - 1, t.ray_points).astype(np.int64)]
+    rays = ray_check(
+        transform_points(T_tls_lidar, src), scan.points, scan.step_rad, t.ray_sigmas * t.sigma_m
+    )
     return Quality(
         fitness=len(near_p) / max(n_source, 1),
+        rays=rays,
+        scan_step_deg=math.degrees(scan.step_rad),
         inlier_rmse_m=rmse,
         overlap=overlap(
             source_lidar,
@@ -210,7 +238,7 @@ def evaluate(
             T_tls_lidar,
             t.overlap_voxel_m,
             t.overlap_distance_m,
-            t.overlap_angle_deg,
+            scan.step_rad,
         ),
         conditioning=cond,
         settled_m=settled_m,
@@ -229,22 +257,36 @@ def no_conditioning() -> Conditioning:
 
 def no_quality(n_source: int) -> Quality:
     """The figures of no registration at all (of `n_source` MEMS points)."""
-    return Quality(0.0, float("inf"), 0.0, no_conditioning(), float("inf"), float("inf"), n_source,
-                   0, np.zeros(0))  # fmt: skip
+    return Quality(0.0, RayCheck(0, 0, 0, 0), 0.0, float("inf"), 0.0, no_conditioning(),
+                   float("inf"), float("inf"), n_source, 0, np.zeros(0))  # fmt: skip
 
 
 def verdict(quality: Quality, thresholds: QualityThresholds) -> tuple[str, ...]:
     """The reasons to reject (empty: accept)."""
     t, q = thresholds, quality
-    if q.fitness == 0.0:
-        return (f"no overlap: no MEMS point has a TLS point within {t.fitness_distance_m} m",)
+    r = q.rays
+    if q.fitness == 0.0 or r.explained == 0:
+        return (
+            "no overlap: no MEMS point lies where the scan's rays stopped "
+            f"(within {t.ray_sigmas * t.sigma_m * 1000:.0f} mm)",
+        )
     reasons: list[str] = []
-    if q.fitness < t.min_fitness:
-        reasons.append(f"fitness {q.fitness:.3f} < {t.min_fitness}")
-    if not q.inlier_rmse_m <= t.max_inlier_rmse_m:
-        reasons.append(f"inlier RMSE {q.inlier_rmse_m:.4f} m > {t.max_inlier_rmse_m} m")
-    if q.overlap < t.min_overlap:
-        reasons.append(f"overlap {q.overlap:.3f} < {t.min_overlap}")
+    if r.consistency < t.min_consistency:
+        reasons.append(
+            f"contradicted by the scan: it saw through {1 - r.consistency:.0%} of the MEMS points "
+            f"its rays reach (consistency {r.consistency:.3f} < {t.min_consistency})"
+        )
+    if r.explained < t.min_explained:
+        reasons.append(
+            f"too little overlap: {r.explained} MEMS points explained by the scan's rays "
+            f"< {t.min_explained}"
+        )
+    rmse_limit = t.max_rmse_sigmas * t.sigma_m
+    if not q.inlier_rmse_m <= rmse_limit:
+        reasons.append(
+            f"inlier RMSE {q.inlier_rmse_m * 1000:.1f} mm > {rmse_limit * 1000:.1f} mm "
+            f"({t.max_rmse_sigmas} x both sensors' noise)"
+        )
     if q.conditioning.ratio < t.min_condition:
         reasons.append(
             f"degenerate geometry: condition {q.conditioning.ratio:.2e} < {t.min_condition:.0e} "
@@ -286,9 +328,14 @@ class Attempt:
     method: RegistrationMethod
 
     def score(self) -> tuple[bool, float, float]:
-        # accepted first, then the most overlap explained, then the smallest residual
-        q = self.quality
-        return (not self.reasons, round(q.fitness * q.overlap, 3), -q.inlier_rmse_m)
+        # accepted first, then the most of the MEMS points explained and the fewest
+        # contradicted, then the smallest residual
+        r = self.quality.rays
+        return (
+            not self.reasons,
+            round(r.explained_fraction * r.consistency, 3),
+            -self.quality.inlier_rmse_m,
+        )
 
 
 def attempt(
@@ -297,12 +344,14 @@ def attempt(
     broad_levels: dict[float, Level],
     broad: np.ndarray,
     bound: Bound,
+    scan: Scan,
     cfg: RegistrationConfig,
     method: RegistrationMethod,
 ) -> Attempt:
-    """One start (`bound.T0`) refined by the coarse-to-fine ICP and judged."""
+    """One start (`bound.T0`) refined by the coarse-to-fine ICP and judged against the whole
+    `scan` (its rays reach beyond any crop)."""
     T, levels = coarse_to_fine(source, broad_levels, broad, bound, cfg)
-    quality = evaluate(levels, cfg.stages, T, source_pts, cfg)
+    quality = evaluate(levels, cfg.stages, T, source_pts, scan, cfg)
     reasons = verdict(quality, cfg.quality)
     if not bound.holds(T):
         reasons += (

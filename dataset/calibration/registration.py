@@ -7,7 +7,8 @@ Steps (`align`):
   1. crop the TLS to the region the MEMS points can reach from the initial guess;
   2. coarse-to-fine point-to-plane ICP from a grid of rotations around the guess
      (`dataset.calibration.icp`);
-  3. quality: fitness, inlier RMSE, overlap, conditioning, settling, and the verdict on them
+  3. quality: what the scan's rays say about the aligned points, inlier RMSE against both
+     sensors' noise, conditioning, settling, and the verdict on them
      (`dataset.calibration.quality`);
   4. where there is no initial guess or its result is rejected, the global fallback
      (`dataset.calibration.global_search`); the best candidate wins.
@@ -30,6 +31,7 @@ from dataset.calibration.icp import Bound, capped, coarse_levels, crop_around, v
 from dataset.calibration.quality import (
     Attempt,
     Quality,
+    Scan,
     attempt,
     no_quality,
     scene_conditioning,
@@ -104,6 +106,7 @@ def _align(
             f"degenerate geometry: the MEMS scene's condition {scene.ratio:.2e} < "
             f"{cfg.quality.min_condition:.0e} (weak: {scene.weak})",
         )
+    scan = Scan.of(target)
     T0 = None
     if T_lidar_tls_init is not None:
         T0 = invert(as_transform(T_lidar_tls_init, "T_lidar_tls_init"))
@@ -116,9 +119,11 @@ def _align(
             )
             with contextlib.suppress(AlignmentError):
                 levels = coarse_levels(pyramid, broad, cfg)
-                attempts.append(attempt(pyramid, source, levels, broad, bound, cfg, "initial"))
+                attempts.append(
+                    attempt(pyramid, source, levels, broad, bound, scan, cfg, "initial")
+                )
     if cfg.fallback != "never" and not (attempts and not attempts[0].reasons):
-        attempts += global_attempts(pyramid, source, target, T0, cfg)
+        attempts += global_attempts(pyramid, source, scan, T0, cfg)
     if not attempts:
         where = "around the initial guess" if T0 is not None else "anywhere"
         return rejected(

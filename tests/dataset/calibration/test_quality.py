@@ -7,6 +7,7 @@ import numpy as np
 
 from dataset.calibration.config import QualityThresholds
 from dataset.calibration.quality import Quality, conditioning, verdict
+from dataset.calibration.rays import RayCheck
 
 
 def _plane(rng, normal, offset, n=3000):
@@ -37,7 +38,8 @@ def test_conditioning_separates_boxes_from_walls():
 
 def _quality(**changes) -> Quality:
     good = _conditioning([(1, 0, 0), (0, 1, 0), (0, 0, 1)])
-    base = {"fitness": 0.9, "inlier_rmse_m": 0.02, "overlap": 0.8, "conditioning": good,
+    base = {"fitness": 0.9, "rays": RayCheck(900, 50, 40, 10), "scan_step_deg": 0.1,
+            "inlier_rmse_m": 0.02, "overlap": 0.8, "conditioning": good,
             "settled_m": 0.0, "settled_deg": 0.0, "n_source": 1000, "n_target": 1000,
             "residuals_m": np.zeros(10)}  # fmt: skip
     base.update(changes)
@@ -47,8 +49,16 @@ def _quality(**changes) -> Quality:
 def test_verdict_names_every_failed_check():
     t = QualityThresholds()
     assert verdict(_quality(), t) == ()
-    reasons = verdict(_quality(fitness=0.2, inlier_rmse_m=0.2, overlap=0.1, settled_m=0.01), t)
-    assert [r.split(" ")[0] for r in reasons] == ["fitness", "inlier", "overlap", "not"]
-    assert verdict(_quality(fitness=0.0), t) == (
-        "no overlap: no MEMS point has a TLS point within 0.5 m",
+    # a low fitness and overlap alone (a coarse or partial scan) are no reason to reject
+    assert verdict(_quality(fitness=0.2, overlap=0.1, rays=RayCheck(300, 20, 600, 80)), t) == ()
+    bad = _quality(rays=RayCheck(150, 100, 0, 0), inlier_rmse_m=0.2, settled_m=0.01)
+    reasons = verdict(bad, t)
+    assert [r.split(" ")[0] for r in reasons] == ["contradicted", "too", "inlier", "not"]
+    assert "saw through 40% of the MEMS points" in reasons[0]
+    assert "51.5 mm (2.5 x both sensors' noise)" in reasons[2]
+    # the noise the residual is judged by is the sensors'
+    noisy = t.model_copy(update={"mems_sigma_m": 0.1})
+    assert [r.split(" ")[0] for r in verdict(bad, noisy)] == ["contradicted", "too", "not"]
+    assert verdict(_quality(rays=RayCheck(0, 0, 10, 990)), t) == (
+        "no overlap: no MEMS point lies where the scan's rays stopped (within 62 mm)",
     )

@@ -39,7 +39,8 @@ def test_recovers_a_known_transform_from_the_preset_error(street):
     assert a.method == "initial" and a.reasons == ()
     assert rot < TOL_DEG and trans < TOL_M
     q = a.quality
-    assert q.fitness > 0.8 and q.overlap > 0.8
+    assert q.fitness > 0.8 and q.overlap > 0.7
+    assert q.rays.consistency > 0.99 and q.rays.explained_fraction > 0.9
     # the residual is the noise the scene was made with (2 cm MEMS, 5 mm TLS), not more
     assert 0.015 < q.inlier_rmse_m < 0.03
     assert q.settled_m < 1e-4
