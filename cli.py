@@ -1249,7 +1249,8 @@ def _print_calibrate_summary(report: dict, paths) -> None:
 
     console = Console()
     table = Table(title=f"lead-calibrate {report['capture']}")
-    cols = ("station", "verdict", "method", "consistency", "explained", "RMSE mm", "condition")
+    cols = ("station", "verdict", "method", "consistency", "explained", "RMSE mm", "condition",
+            "bound95 deg", "bound95 mm")  # fmt: skip
     for col in cols:
         table.add_column(
             col, justify="left" if col in ("station", "verdict", "method") else "right"
@@ -1259,6 +1260,8 @@ def _print_calibrate_summary(report: dict, paths) -> None:
         table.add_row(
             s["name"], s["verdict"], s["method"], f"{s['consistency']:.3f}",
             f"{s['explained']:.3f}", rmse, f"{s['condition']:.1e}",
+            "-" if s["bound95_deg"] is None else f"{s['bound95_deg']:.4f}",
+            "-" if s["bound95_mm"] is None else f"{s['bound95_mm']:.1f}",
         )  # fmt: skip
     console.print(table)
     for s in report["stations"]:

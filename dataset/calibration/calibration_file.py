@@ -71,6 +71,10 @@ class QualityEntry(_Strict):
     settled_m: float | None
     settled_deg: float | None
     correspondences: int
+    # 95 % bounds on the error of T_lidar_tls: the whole rotation, the translation's norm
+    # (None: no bound, e.g. nothing aligned); see docs/results.md, "The error bound"
+    bound95_rotation_deg: float | None = None
+    bound95_translation_m: float | None = None
 
 
 class AccumulationEntry(_Strict):

@@ -139,7 +139,7 @@ class QualityThresholds(BaseModel):
     # thin structures between the scan's rays contradict a correct alignment only here and
     # there; another street or a pose off by a degree is contradicted on a quarter or more
     min_consistency: float = Field(default=0.85, ge=0, le=1)
-    # the points judged by the rays (an even subset of the last level), and how many of them
+    # the points judged by the rays (an even subset of the MEMS points), and how many of them
     # must be explained: too few say nothing whatever their fraction
     ray_points: int = Field(default=20_000, ge=100)
     min_explained: int = Field(default=200, ge=1)
@@ -158,6 +158,15 @@ class QualityThresholds(BaseModel):
     # the last stage, rerun from its own result, must move less than this (converged)
     settle_m: float = Field(default=0.001, gt=0)
     settle_deg: float = Field(default=0.002, gt=0)
+    # the 95 % error bound (`quality.error_bound`): a block bootstrap over blocks of this
+    # size and this many resamples, with the spread of the last stage rerun on variants of the
+    # scan (normals from these neighbour counts, each half of its points; this many
+    # iterations from the solution) times bound_spread_factor
+    bound_block_m: float = Field(default=4.0, gt=0)
+    bound_replicates: int = Field(default=400, ge=20)
+    bound_normal_neighbours: tuple[int, ...] = (8, 40)
+    bound_iterations: int = Field(default=20, ge=1)
+    bound_spread_factor: float = Field(default=2.8, gt=0)
 
     @property
     def sigma_m(self) -> float:

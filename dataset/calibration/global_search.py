@@ -19,7 +19,8 @@ import numpy as np
 
 from dataset.calibration.config import GlobalConfig, RegistrationConfig
 from dataset.calibration.icp import Bound, Pyramid, coarse_levels, crop_around, point_cloud
-from dataset.calibration.quality import Attempt, Scan, attempt
+from dataset.calibration.quality import Attempt, attempt
+from dataset.calibration.rays import ScanRays
 from dataset.errors import AlignmentError
 from rig.geometry import rotation_angle_deg, translation_error_m
 
@@ -74,7 +75,7 @@ def _features(points: np.ndarray, voxel: float, cfg: GlobalConfig) -> tuple[Poin
 def global_attempts(
     pyramid: Pyramid,
     source: np.ndarray,
-    scan: Scan,
+    scan: ScanRays,
     T0: np.ndarray | None,
     cfg: RegistrationConfig,
 ) -> list[Attempt]:

@@ -80,6 +80,8 @@ def station_entry(st: StationResult, root: Path) -> StationEntry:
             settled_m=_finite(q.settled_m),
             settled_deg=_finite(q.settled_deg),
             correspondences=len(q.residuals_m),
+            bound95_rotation_deg=_finite(q.bound95_rotation_deg),
+            bound95_translation_m=_finite(q.bound95_translation_m),
         ),
         accumulation=AccumulationEntry(
             method=acc.method,
@@ -168,14 +170,23 @@ def qa_pictures(run: CalibrationRun) -> dict[str, np.ndarray]:
             state = "REJECTED (drawn at its rejected alignment)"
         lines = [
             f"{st.name}: {state}",
+            f"95 % error bound {_bound_text(a.quality)}",
             f"frame {frames.frame(index).name}; TLS by depth, white: its depth edges",
         ]
         out[f"{st.name}_overlay.png"] = caption(img, lines)
-        out[f"{st.name}_residuals.png"] = residual_histogram(
+        histogram = residual_histogram(
             a.quality.residuals_m, title=f"{st.name}: MEMS-to-TLS residuals ({state})",
             range_m=cfg.histogram_range_m,
         )  # fmt: skip
+        bound = f"95 % error bound of T_lidar_tls: {_bound_text(a.quality)}"
+        out[f"{st.name}_residuals.png"] = caption(histogram, [bound])
     return out
+
+
+def _bound_text(q) -> str:
+    if not (np.isfinite(q.bound95_rotation_deg) and np.isfinite(q.bound95_translation_m)):
+        return "-"
+    return f"{q.bound95_rotation_deg:.4f} deg / {q.bound95_translation_m * 1000:.1f} mm"
 
 
 def write_outputs(run: CalibrationRun, created_by: str = "lead-calibrate") -> list[Path]:
@@ -214,6 +225,8 @@ def summary(run: CalibrationRun, truth: Truth | None = None) -> dict[str, Any]:
             "inlier_rmse_m": _finite(round(float(q.inlier_rmse_m), 5)),
             "overlap": round(float(q.overlap), 4),
             "condition": float(f"{q.conditioning.ratio:.3e}"),
+            "bound95_deg": _finite(round(float(q.bound95_rotation_deg), 5)),
+            "bound95_mm": _finite(round(float(q.bound95_translation_m) * 1000, 2)),
             "weak_direction": q.conditioning.weak,
             "accumulation": st.accumulated.method,
             "points": len(st.accumulated.points),

@@ -31,7 +31,7 @@ from dataset.calibration.icp import (
     point_cloud,
     with_normals,
 )
-from dataset.calibration.rays import RayCheck, angular_step, ray_check
+from dataset.calibration.rays import RayCheck, ScanRays, angular_cells, ray_check
 from rig.geometry import invert, rotation_angle_deg, transform_points, translation_error_m
 
 
@@ -59,9 +59,11 @@ class Quality:
     """fitness: fraction of last-level MEMS points with a TLS point within the fitness distance.
     inlier_rmse_m: RMS point-to-plane residual of the last stage's correspondences. overlap:
     fraction of the MEMS cloud's occupied voxels holding a point with a TLS neighbour within the
-    overlap distance. rays: what the scan's rays say about (a subset of) the last-level MEMS
+    overlap distance. rays: what the scan's rays say about (an even subset of) the MEMS
     points. scan_step_deg: the scan's angular step, measured from it.
-    residuals_m: (K,) signed point-to-plane residuals of the last-stage inliers."""
+    residuals_m: (K,) signed point-to-plane residuals of the last-stage inliers.
+    bound95_rotation_deg / bound95_translation_m: the 95 % bound on the whole rotation error and
+    on the norm of the translation error of `T_lidar_tls` (`error_bound`)."""
 
     fitness: float
     rays: RayCheck
@@ -74,22 +76,11 @@ class Quality:
     n_source: int
     n_target: int
     residuals_m: np.ndarray = field(repr=False)
+    bound95_rotation_deg: float = float("inf")
+    bound95_translation_m: float = float("inf")
 
 
 # --- the figures ----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Scan:
-    """The whole TLS scan a station is judged against: points (M, 3) metres, tls frame (the
-    scanner at the origin), and its angular step (radians, `rays.angular_step`)."""
-
-    points: np.ndarray
-    step_rad: float
-
-    @classmethod
-    def of(cls, points: np.ndarray) -> Scan:
-        return cls(points, angular_step(points))
 
 
 def _correspondences(
@@ -150,6 +141,114 @@ def conditioning(
     )
 
 
+def _pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """How far apart two `T_tls_lidar` put the station: rotation (deg), and the distance
+    between the translations of their `T_lidar_tls` (m)."""
+    return (
+        float(rotation_angle_deg(T_a, T_b)),
+        float(translation_error_m(invert(T_a), invert(T_b))),
+    )
+
+
+def variant_spread(
+    level: Level,
+    stage: IcpStage,
+    T_tls_lidar: np.ndarray,
+    neighbours: int,
+    step_rad: float,
+    cfg: QualityThresholds,
+) -> tuple[float, float]:
+    """RMS change of the solution (rotation deg, translation m) when the last stage is rerun
+    from it on other, equally valid views of the same scan: its normals from fewer and from
+    more neighbours (`cfg.bound_normal_neighbours`), and each half of its points alone, as a
+    checkerboard of the scanner's angular grid (`step_rad`): a scan with half the rays, whose
+    normals come from `neighbours`. What the sampling and the normals do to the pose shows in
+    how far it moves."""
+    target = level.target
+    variants = [with_normals(target, k) for k in cfg.bound_normal_neighbours]
+    if step_rad > 0:
+        u = np.asarray(target.points)
+        cells = angular_cells(u / np.linalg.norm(u, axis=1, keepdims=True), step_rad)
+        black = (cells.sum(axis=1) % 2) == 0
+        for half in (np.flatnonzero(black), np.flatnonzero(~black)):
+            variants.append(with_normals(target.select_by_index(half.tolist()), neighbours))
+    moves = []
+    for tgt in variants:
+        if len(tgt.points) < 10:
+            continue
+        T = icp_stage(Level(level.voxel_m, level.source, tgt), stage, T_tls_lidar,
+                      iterations=cfg.bound_iterations)  # fmt: skip
+        moves.append(_pose_change(T, T_tls_lidar))
+    if not moves:
+        return float("inf"), float("inf")
+    rms = np.sqrt(np.mean(np.square(moves), axis=0))
+    return float(rms[0]), float(rms[1])
+
+
+def block_bootstrap(
+    p_tls: np.ndarray,
+    normals: np.ndarray,
+    residuals: np.ndarray,
+    weights: np.ndarray,
+    cfg: QualityThresholds,
+) -> tuple[float, float]:
+    """The 95th percentiles of the pose change (rotation deg, translation of `T_lidar_tls` m)
+    over a block bootstrap of the point-to-plane system at the solution.
+
+    The residuals of real scans are not independent: a patch of the scan sampled coarsely, its
+    normals leaning, a few mixed pixels, all alike over metres. So the correspondences are
+    grouped into blocks of `cfg.bound_block_m` (tls frame), the blocks resampled (each drawn a
+    Poisson(1) number of times, `cfg.bound_replicates` times), and for each resample the
+    Gauss-Newton step from the solution solved: how far the pose would move had the station
+    seen another draw of such patches.
+
+    p_tls: (K, 3) source points at the solution (tls frame); normals: (K, 3) their target
+    normals; residuals, weights: (K,) the signed residuals and their kernel weights.
+    """
+    w = np.asarray(weights, np.float64)
+    if len(p_tls) < 6 or w.sum() < 6:
+        return float("inf"), float("inf")
+    c = np.average(p_tls, axis=0, weights=w)
+    J = np.hstack([normals, np.cross(p_tls - c, normals)])  # d r / d (translation, rotation)
+    keys = np.floor(p_tls / cfg.bound_block_m).astype(np.int64)
+    _, block = np.unique(keys, axis=0, return_inverse=True)
+    block = block.ravel()
+    n_blocks = int(block.max()) + 1
+    Hk = np.zeros((n_blocks, 36))
+    np.add.at(Hk, block, (w[:, None, None] * J[:, :, None] * J[:, None, :]).reshape(-1, 36))
+    gk = np.zeros((n_blocks, 6))
+    np.add.at(gk, block, (w * residuals)[:, None] * J)
+    rng = np.random.default_rng(0)
+    counts = rng.poisson(1.0, (cfg.bound_replicates, n_blocks)).astype(np.float64)
+    ridge = 1e-9 * np.trace(Hk.sum(0).reshape(6, 6)) * np.eye(6)
+    H = (counts @ Hk).reshape(-1, 6, 6) + ridge
+    step0 = -np.linalg.solve(Hk.sum(0).reshape(6, 6) + ridge, gk.sum(0))
+    steps = -np.linalg.solve(H, (counts @ gk)[:, :, None])[:, :, 0] - step0
+    tau, omega = steps[:, :3], steps[:, 3:]
+    # a motion (tau, omega) about c moves the scanner's origin (the translation of
+    # T_lidar_tls, up to a rotation) by tau + omega x (0 - c)
+    rotation = np.degrees(np.linalg.norm(omega, axis=1))
+    translation = np.linalg.norm(tau - np.cross(omega, c), axis=1)
+    return float(np.percentile(rotation, 95)), float(np.percentile(translation, 95))
+
+
+def error_bound(
+    bootstrap: tuple[float, float], spread: tuple[float, float], cfg: QualityThresholds
+) -> tuple[float, float]:
+    """The 95 % bound (rotation deg, translation m): the block bootstrap's 95th percentile
+    (the errors that differ from patch to patch) combined in quadrature with
+    `cfg.bound_spread_factor` x the variants' RMS change (what every patch shares: sampling
+    and normals). The factor: the 95 % point of the norm of a 3-D normal error is 2.8 sigma;
+    a variant's change is the difference of two solutions, sqrt(2) sigma; four variants
+    estimate that sigma loosely (Student's t with 4 degrees of freedom, 2.78 against 1.96 at
+    95 %): 2.8 / sqrt(2) x 2.78 / 1.96 = 2.8."""
+    k = cfg.bound_spread_factor
+    return (
+        float(np.hypot(bootstrap[0], k * spread[0])),
+        float(np.hypot(bootstrap[1], k * spread[1])),
+    )
+
+
 def _describe(v: np.ndarray) -> str:
     """A 6-vector (translation, length-scaled rotation) in words, about the lidar axes."""
     t, w = v[:3], v[3:]
@@ -202,7 +301,7 @@ def evaluate(
     stages: Sequence[IcpStage],
     T_tls_lidar: np.ndarray,
     source_lidar: np.ndarray,
-    scan: Scan,
+    scan: ScanRays,
     cfg: RegistrationConfig,
 ) -> Quality:
     """Quality figures at a solution (see `Quality`), including the settle check."""
@@ -215,18 +314,24 @@ def evaluate(
     p, q, n, _ = _correspondences(tree, level, T_tls_lidar, last.max_distance_m)
     residuals = np.sum((p - q) * n, axis=1)
     weights = _tukey_weights(residuals, last.kernel_k_m)
+    bound = float("inf"), float("inf")
     if weights.sum() < 6:
         cond, rmse = no_conditioning(), float("inf")
     else:
         R_lidar_tls = invert(T_tls_lidar)[:3, :3]
         cond = conditioning(p, n, residuals, weights, R_lidar_tls, cfg.quality.condition_length_m)
         rmse = float(np.sqrt(np.mean(residuals**2)))
-    src = np.asarray(level.source.points)
+        bound = error_bound(
+            block_bootstrap(p, n, residuals, weights, t),
+            variant_spread(level, last, T_tls_lidar, cfg.normal_neighbours, scan.step_rad, t),
+            t,
+        )
+    # the raw MEMS points, not the voxel-averaged ones: an average across a depth edge hangs
+    # in the air between its surfaces, where the scanner saw through
+    src = np.asarray(source_lidar)
     if len(src) > t.ray_points:
         src = src[np.linspace(0, len(src) - 1, t.ray_points).astype(np.int64)]
-    rays = ray_check(
-        transform_points(T_tls_lidar, src), scan.points, scan.step_rad, t.ray_sigmas * t.sigma_m
-    )
+    rays = ray_check(transform_points(T_tls_lidar, src), scan, t.ray_sigmas * t.sigma_m)
     return Quality(
         fitness=len(near_p) / max(n_source, 1),
         rays=rays,
@@ -246,6 +351,8 @@ def evaluate(
         n_source=n_source,
         n_target=len(level.target.points),
         residuals_m=residuals,
+        bound95_rotation_deg=bound[0],
+        bound95_translation_m=bound[1],
     )
 
 
@@ -344,7 +451,7 @@ def attempt(
     broad_levels: dict[float, Level],
     broad: np.ndarray,
     bound: Bound,
-    scan: Scan,
+    scan: ScanRays,
     cfg: RegistrationConfig,
     method: RegistrationMethod,
 ) -> Attempt:

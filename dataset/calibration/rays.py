@@ -55,32 +55,59 @@ def _directions(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return points / np.maximum(r, 1e-12)[:, None], r
 
 
-def angular_step(scan_tls: np.ndarray, sample: int = 2000, patch_deg: float = 3.0) -> float:
-    """The scan's angular sampling step (radians): the median angle between a scan point and
-    its nearest neighbour in direction, over a patch of the scan around a few sample rays.
+def angular_step(directions: np.ndarray, patch_rays: int = 4000, patch_deg: float = 3.0) -> float:
+    """The scan's angular sampling step (radians): the median angle between a scan ray and its
+    nearest neighbour, over patches of the scan (the `patch_rays` rays nearest a few sample
+    rays, within `patch_deg`), probed at their inner half.
 
-    scan_tls: (M, 3) metres, the scanner's frame (the scanner at the origin).
+    directions: (M, 3) unit vectors of the scan's returns (the scanner's frame).
     """
-    u, r = _directions(np.asarray(scan_tls, np.float64))
-    u = u[r > 0]
+    u = np.asarray(directions)
     if len(u) < 3:
         return 0.0
     rng = np.random.default_rng(0)
-    centres = u[rng.choice(len(u), min(8, len(u)), replace=False)]
-    cos = math.cos(math.radians(patch_deg))
+    centres = u[rng.choice(len(u), min(8, len(u)), replace=False)].astype(np.float64)
+    cos = u @ centres.T.astype(u.dtype)  # one pass over the scan
     steps = []
-    for c in centres:
-        patch = u[u @ c > cos]
+    for j in range(len(centres)):
+        idx = np.flatnonzero(cos[:, j] > math.cos(math.radians(patch_deg)))
+        if len(idx) > patch_rays:  # a bounded patch: a scan seen from afar crowds into one
+            idx = idx[np.argpartition(-cos[idx, j], patch_rays)[:patch_rays]]
+        if len(idx) < 3:
+            continue
+        inner = idx[np.argsort(-cos[idx, j], kind="stable")][: max(len(idx) // 2, 2)]
+        # repeated directions (returns that coincide in float32) are one ray: scipy's tree
+        # also builds badly on many duplicates
+        patch = np.unique(u[idx].astype(np.float64), axis=0)
         if len(patch) < 3:
             continue
-        tree = cKDTree(patch)
-        probe = patch[rng.choice(len(patch), min(sample // 8, len(patch)), replace=False)]
-        d, _ = tree.query(probe, k=2)
+        tree = cKDTree(patch, balanced_tree=False)
+        d, _ = tree.query(np.unique(u[inner].astype(np.float64), axis=0), k=2)
         steps.append(d[:, 1])
     return float(np.median(np.concatenate(steps))) if steps else 0.0
 
 
-def _cells(u: np.ndarray, step: float) -> np.ndarray:
+@dataclass(frozen=True)
+class ScanRays:
+    """A scan as its rays: points (M, 3) metres in the scanner's frame (the scanner at the
+    origin), their unit directions (M, 3) float32 and ranges (M,) float32, and its angular
+    step (radians, `angular_step`). Built once per station (`ScanRays.of`)."""
+
+    points: np.ndarray
+    directions: np.ndarray
+    ranges: np.ndarray
+    step_rad: float
+
+    @classmethod
+    def of(cls, points: np.ndarray) -> ScanRays:
+        pts = np.asarray(points, np.float64)
+        u, r = _directions(pts)
+        keep = r > 0
+        u, r = u[keep].astype(np.float32), r[keep].astype(np.float32)
+        return cls(pts, u, r, angular_step(u))
+
+
+def angular_cells(u: np.ndarray, step: float) -> np.ndarray:
     """(N, 2) int64 (azimuth, elevation) cell indices of unit directions on a `step` grid."""
     az = np.arctan2(u[:, 1], u[:, 0])
     el = np.arcsin(np.clip(u[:, 2], -1.0, 1.0))
@@ -92,44 +119,42 @@ def _keys(cells: np.ndarray) -> np.ndarray:
     return ((cells[:, 0] + off) << _BITS) | (cells[:, 1] + off)
 
 
-def ray_check(
-    points_tls: np.ndarray, scan_tls: np.ndarray, step_rad: float, tolerance_m: float
-) -> RayCheck:
+def ray_check(points_tls: np.ndarray, scan: ScanRays, tolerance_m: float) -> RayCheck:
     """Classify points (tls frame) against the scan's rays (see the module).
 
     points_tls: (N, 3) metres, the MEMS points placed in the tls frame by the alignment.
-    scan_tls: (M, 3) metres, the scan (scanner at the origin). step_rad: its angular step
-    (`angular_step`). tolerance_m: how far along a ray a point may lie from where the rays
-    stopped and still be explained (a few sigma of both sensors' combined range noise).
+    tolerance_m: how far along a ray a point may lie from where the rays stopped and still be
+    explained (a few sigma of both sensors' combined range noise).
     """
     p = np.asarray(points_tls, np.float64)
-    if len(p) == 0 or step_rad <= 0:
+    step = scan.step_rad
+    if len(p) == 0 or step <= 0:
         return RayCheck(0, 0, 0, len(p))
     u, rho = _directions(p)
     # only the scan's rays near the points' directions matter: a cone around them
     axis = u.mean(axis=0)
     axis = axis / max(float(np.linalg.norm(axis)), 1e-12)
-    half = float(np.arccos(np.clip(u @ axis, -1.0, 1.0)).max()) + 3 * step_rad
-    scan = np.asarray(scan_tls, np.float64)
-    us, rs = _directions(scan)
-    inside = (us @ axis > math.cos(min(half, math.pi))) & (rs > 0)
-    keys = _keys(_cells(us[inside], step_rad))
-    ranges = rs[inside]
+    half = float(np.arccos(np.clip(u @ axis, -1.0, 1.0)).max()) + 3 * step
+    inside = scan.directions @ axis.astype(np.float32) > math.cos(min(half, math.pi))
+    keys = _keys(angular_cells(scan.directions[inside].astype(np.float64), step))
+    ranges = scan.ranges[inside].astype(np.float64)
     order = np.argsort(keys, kind="stable")
     keys, ranges = keys[order], ranges[order]
+    if len(keys) == 0:
+        return RayCheck(0, 0, 0, len(p))
     cell_keys, start = np.unique(keys, return_index=True)
-    near = np.minimum.reduceat(ranges, start) if len(ranges) else np.zeros(0)
-    far = np.maximum.reduceat(ranges, start) if len(ranges) else np.zeros(0)
+    near = np.minimum.reduceat(ranges, start)
+    far = np.maximum.reduceat(ranges, start)
     lo = np.full(len(p), np.inf)
     hi = np.full(len(p), -np.inf)
-    cells = _cells(u, step_rad)
+    cells = angular_cells(u, step)
     for da in (-1, 0, 1):
         for de in (-1, 0, 1):
             k = _keys(cells + np.array([da, de]))
-            i = np.clip(np.searchsorted(cell_keys, k), 0, max(len(cell_keys) - 1, 0))
-            found = cell_keys[i] == k if len(cell_keys) else np.zeros(len(k), bool)
-            lo = np.where(found, np.minimum(lo, near[i] if len(near) else lo), lo)
-            hi = np.where(found, np.maximum(hi, far[i] if len(far) else hi), hi)
+            i = np.minimum(np.searchsorted(cell_keys, k), len(cell_keys) - 1)
+            found = cell_keys[i] == k
+            lo = np.where(found, np.minimum(lo, near[i]), lo)
+            hi = np.where(found, np.maximum(hi, far[i]), hi)
     seen = np.isfinite(lo)
     explained = seen & (rho >= lo - tolerance_m) & (rho <= hi + tolerance_m)
     contradicted = seen & (rho < lo - tolerance_m)

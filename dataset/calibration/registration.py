@@ -31,11 +31,11 @@ from dataset.calibration.icp import Bound, capped, coarse_levels, crop_around, v
 from dataset.calibration.quality import (
     Attempt,
     Quality,
-    Scan,
     attempt,
     no_quality,
     scene_conditioning,
 )
+from dataset.calibration.rays import ScanRays
 from dataset.errors import AlignmentError
 from rig.geometry import as_transform, invert
 
@@ -106,7 +106,7 @@ def _align(
             f"degenerate geometry: the MEMS scene's condition {scene.ratio:.2e} < "
             f"{cfg.quality.min_condition:.0e} (weak: {scene.weak})",
         )
-    scan = Scan.of(target)
+    scan = ScanRays.of(target)
     T0 = None
     if T_lidar_tls_init is not None:
         T0 = invert(as_transform(T_lidar_tls_init, "T_lidar_tls_init"))

@@ -31,6 +31,8 @@ def test_a_quick_scan_is_accepted_when_the_alignment_is_right(coarse):
         assert st["method"] == "initial"
         assert st["error_deg"] < 0.02 and st["error_mm"] < 15.0, st
         assert st["consistency"] > 0.9
+        # the truth lies inside the station's 95 % bound
+        assert st["error_deg"] <= st["bound95_deg"] and st["error_mm"] <= st["bound95_mm"], st
 
 
 def test_the_scan_of_another_street_is_rejected(coarse, capture, tmp_path):

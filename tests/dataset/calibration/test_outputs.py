@@ -16,7 +16,7 @@ from dataset.calibration.config import config_from_dict
 from dataset.calibration.outputs import write_outputs
 from rig.capture import load_rig, save_rig
 from rig.errors import CameraError
-from rig.geometry import make_T, rotation_angle_deg, rotation_from_axis_angle
+from rig.geometry import make_T, rotation_angle_deg, rotation_from_axis_angle, translation_error_m
 from rig.sim import load_truth
 from tests.dataset.calibration.sim_fixture import fresh_copy
 
@@ -34,7 +34,14 @@ def test_outputs_are_written_and_read_back(run, capture, tmp_path):
     for name, entry in doc.stations.items():
         assert entry.verdict == "accepted"
         T = np.array(entry.T_lidar_tls)
-        assert rotation_angle_deg(T, np.array(truth.station(name).T_lidar_tls)) < TOL_DEG
+        T_true = np.array(truth.station(name).T_lidar_tls)
+        assert rotation_angle_deg(T, T_true) < TOL_DEG
+        # the error bound is written, and holds
+        q = entry.quality
+        assert q.bound95_rotation_deg is not None and q.bound95_translation_m is not None
+        assert rotation_angle_deg(T, T_true) <= q.bound95_rotation_deg
+        assert translation_error_m(T, T_true) <= q.bound95_translation_m
+        assert q.consistency > 0.9 and q.explained > q.contradicted
         # (this run read the original capture: its scan paths lie outside the copy)
         assert entry.scan.endswith(f"tls/{name}.las") and entry.accumulation.method == "static"
     assert doc.intrinsics.to_intrinsics() == run.intrinsics

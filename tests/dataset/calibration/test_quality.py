@@ -4,9 +4,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from dataset.calibration.config import QualityThresholds
-from dataset.calibration.quality import Quality, conditioning, verdict
+from dataset.calibration.quality import Quality, block_bootstrap, conditioning, error_bound, verdict
 from dataset.calibration.rays import RayCheck
 
 
@@ -62,3 +63,34 @@ def test_verdict_names_every_failed_check():
     assert verdict(_quality(rays=RayCheck(0, 0, 10, 990)), t) == (
         "no overlap: no MEMS point lies where the scan's rays stopped (within 62 mm)",
     )
+
+
+def _box_system(noise_m: float, n: int = 4000):
+    """Correspondences on the three faces of a box 20 m away, residuals of `noise_m`."""
+    rng = np.random.default_rng(3)
+    p, nrm = zip(*[_plane(rng, normal, 20.0, n) for normal in np.eye(3)])
+    p, nrm = np.vstack(p), np.vstack(nrm)
+    return p, nrm, noise_m * rng.standard_normal(len(p)), np.ones(len(p))
+
+
+def test_block_bootstrap_grows_with_the_noise_and_shrinks_with_the_blocks_seen():
+    t = QualityThresholds()
+    quiet = block_bootstrap(*_box_system(0.01), t)
+    loud = block_bootstrap(*_box_system(0.04), t)
+    assert loud[0] == pytest.approx(4 * quiet[0], rel=1e-6)
+    assert loud[1] == pytest.approx(4 * quiet[1], rel=1e-6)
+    # the same residuals in one block per face: a pose barely constrained by three patches
+    coarse = block_bootstrap(*_box_system(0.01), t.model_copy(update={"bound_block_m": 1000.0}))
+    assert coarse[1] > quiet[1]
+    assert block_bootstrap(np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3), np.ones(3), t) == (
+        float("inf"),
+        float("inf"),
+    )
+
+
+def test_error_bound_adds_what_every_patch_shares():
+    t = QualityThresholds()
+    assert error_bound((0.003, 0.004), (0.0, 0.0), t) == pytest.approx((0.003, 0.004))
+    assert error_bound((0.0, 0.0), (0.01, 0.002), t) == pytest.approx((0.028, 0.0056))
+    two = t.model_copy(update={"bound_spread_factor": 2.0})
+    assert error_bound((0.003, 0.0), (0.002, 0.0), two)[0] == pytest.approx(0.005)

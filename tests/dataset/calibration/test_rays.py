@@ -4,12 +4,13 @@ degree is contradicted."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from dataset.calibration.rays import RayCheck, angular_step, ray_check
+from dataset.calibration.rays import RayCheck, ScanRays, ray_check
 from rig.geometry import invert, make_T, rotation_from_axis_angle, transform_points
 from tests.dataset.calibration.synthetic_scene import street_station
 
@@ -25,12 +26,12 @@ def coarse():
 def _check(station, T_lidar_tls, scan=None) -> RayCheck:
     scan = station.tls if scan is None else scan
     pts = transform_points(invert(T_lidar_tls), station.mems)
-    return ray_check(pts, scan, angular_step(scan), TOLERANCE_M)
+    return ray_check(pts, ScanRays.of(scan), TOLERANCE_M)
 
 
 def test_angular_step_is_measured_from_the_scan(coarse):
     # a grid of azimuths and elevations: its rays are closer than the step at high elevations
-    assert 0.35 < math.degrees(angular_step(coarse.tls)) <= 0.4
+    assert 0.35 < math.degrees(ScanRays.of(coarse.tls).step_rad) <= 0.4
 
 
 def test_truth_is_explained_on_a_coarse_scan(coarse):
@@ -58,9 +59,11 @@ def test_half_a_metre_off_is_hidden_or_contradicted(coarse):
 def test_points_outside_the_scan_are_unseen_and_nothing_is_judged_without_a_step(coarse):
     pts = transform_points(invert(coarse.T_lidar_tls), coarse.mems)
     behind = -pts  # the scan covers azimuths -80..40 degrees only
-    far = ray_check(behind, coarse.tls, angular_step(coarse.tls), TOLERANCE_M)
+    scan = ScanRays.of(coarse.tls)
+    far = ray_check(behind, scan, TOLERANCE_M)
     assert far.unseen > 0.9 * len(pts) and far.explained_fraction < 0.1
-    assert ray_check(pts, coarse.tls, 0.0, TOLERANCE_M) == RayCheck(0, 0, 0, len(pts))
+    no_step = dataclasses.replace(scan, step_rad=0.0)
+    assert ray_check(pts, no_step, TOLERANCE_M) == RayCheck(0, 0, 0, len(pts))
     assert (
         RayCheck(0, 0, 0, 0).consistency == 0.0 and RayCheck(0, 0, 0, 0).explained_fraction == 0.0
     )
