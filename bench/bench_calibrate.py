@@ -1,6 +1,7 @@
-"""Benchmark of the MEMS-to-TLS alignment (`dataset.calibration.align`) against the plain
-single-scale Open3D point-to-plane ICP a user would write first, on the same simulated stations
-in one run.
+"""Benchmark of the MEMS-to-TLS alignment (`dataset.calibration.align`) against two peers on
+the same simulated stations in one run: the plain single-scale Open3D point-to-plane ICP a
+user would write first, and small_gicp's point-to-plane ICP (`pip install small-gicp`, the
+`bench` extra).
 
     .venv/bin/python bench/bench_calibrate.py [--seeds 101 102 103 104] [--preset full]
         [--starts 20] [--global-starts 4] [--big-points 10000000] [--out bench/out/calibrate]
@@ -8,29 +9,31 @@ in one run.
     .venv/bin/python bench/bench_calibrate.py --preset demo --seeds 101 102 103 104 105 106 \
         107 108 109 110 --global-starts 10 --big-points 0
 
-Stations: the `full` preset (dense VZ-2000 scans, 0.08 degree steps; or `demo`, 0.15 degrees)
-of held-out seeds (the tests use seed 0, the demo seed 7), with the camera shrunk to 1/16 of
-the sensor (the camera plays no part in the alignment; it dominates the time of a
-simulation). Captures are cached under --out (a `full` one takes about 3 minutes to simulate).
-On `demo` the scans are too sparse for 5 mm everywhere: where the Tele-15 sees the street's
-facades only at grazing angles, the lateral translation is weakly constrained and ends a few
-mm off (the conditioning figure in the verdict shows it).
+Stations: the `full` preset (dense VZ-2000 scans, 0.08 degree steps; `demo`, 0.15 degrees;
+`tiny`, 0.4 degrees) of held-out seeds (the tests use seed 0, the demo seed 7), with the camera
+shrunk to 1/16 of the sensor (the camera plays no part in the alignment; it dominates the time
+of a simulation). Captures are cached under --out (a `full` one takes a minute or more to
+simulate).
 
-Measured, for both methods on the same inputs:
+Measured, for all three on the same inputs:
   1. accuracy from rig.yaml's guess (the preset's 0.5 m / 2 degree error): rotation (degrees)
      and translation (mm) errors against truth/truth.yaml, per station;
   2. convergence from that guess (all stations), from 2 m / 10 degrees (--starts random
      poses, spread over the stations) and, for the global fallback, from 10 m / 30 degrees
      (--global-starts poses): "converged" = within 0.01 degree and 5 mm of the truth (ours must
-     also accept the station); the plain ICP's count within 0.1 degree / 5 cm is shown too;
-  3. the time to align a scan of --big-points points (a station's scan replicated with 5 mm
-     jitter up to that size), and to read it from LAS.
+     also accept the station); the peers' count within 0.1 degree / 5 cm is shown too;
+  3. ours only: how many accepted stations lie inside their 95 % error bound, and the median
+     bound over the median error;
+  4. the time per station from the guess and of the global fallback, and the time to align a
+     scan of --big-points points (a station's scan replicated with 5 mm jitter up to that
+     size), and to read it from LAS.
 Times are wall clock with the CPU time of the process beside them (all its threads: Open3D's
-ICP runs several).
+ICP runs several; small_gicp is given one).
 
-The baseline (`plain_icp`): both clouds voxel-downsampled at 0.1 m, target normals from a
-0.3 m / 30-neighbour search, `registration_icp` point-to-plane with one 1.0 m correspondence
-distance and Open3D's default criteria (30 iterations), on the whole scan.
+The peers: both clouds voxel-downsampled at 0.1 m, point-to-plane with one 1.0 m
+correspondence distance on the whole scan; Open3D with target normals from a 0.3 m /
+30-neighbour search and its default criteria (30 iterations), small_gicp with its own
+normals (`small_gicp.align`, `PLANE_ICP`, 30 iterations at most).
 Timings depend on the machine's load: with other jobs on its 2 cores they are noisy.
 """
 
@@ -107,6 +110,25 @@ def plain_icp(mems: np.ndarray, tls: np.ndarray, T_lidar_tls_init: np.ndarray) -
     return invert(np.asarray(result.transformation))
 
 
+def small_gicp_icp(mems: np.ndarray, tls: np.ndarray, T_lidar_tls_init: np.ndarray) -> np.ndarray:
+    """small_gicp's point-to-plane ICP as its README calls it: its own downsampling (0.1 m, as
+    the plain Open3D peer) and normals, one 1.0 m correspondence distance, on the whole scan,
+    one thread (as the machine's share)."""
+    import small_gicp
+
+    from rig.geometry import invert
+
+    result = small_gicp.align(
+        np.ascontiguousarray(tls, np.float64), np.ascontiguousarray(mems, np.float64),
+        invert(T_lidar_tls_init), registration_type="PLANE_ICP", downsampling_resolution=0.1,
+        max_correspondence_distance=1.0, num_threads=1, max_iterations=30,
+    )  # fmt: skip
+    return invert(np.asarray(result.T_target_source))
+
+
+PEERS = {"plain Open3D": plain_icp, "small_gicp": small_gicp_icp}
+
+
 def ours(mems, tls, T_lidar_tls_init):
     from dataset.calibration import align
 
@@ -134,32 +156,60 @@ def starts(stations, n: int, trans_m: float, rot_deg: float, seed: int):
     return [(st, st.T_true @ random_perturbation(rng, trans_m, rot_deg)) for st in picks]
 
 
-def run_both(cases):
-    """Per case: (station, our alignment, our errors, our seconds, plain errors, plain seconds,
-    our CPU seconds, plain CPU seconds)."""
+def _timed(fn, *args):
+    t, c = time.perf_counter(), time.process_time()
+    out = fn(*args)
+    return out, time.perf_counter() - t, time.process_time() - c
+
+
+def run_all(cases):
+    """Per case: (station, our alignment, our errors, our seconds, our CPU seconds, and per
+    peer (errors, seconds, CPU seconds))."""
     rows = []
     for st, T0 in cases:
-        t, c = time.perf_counter(), time.process_time()
-        T, a = ours(st.mems, st.tls, T0)
-        t_ours, c_ours = time.perf_counter() - t, time.process_time() - c
+        (T, a), t_ours, c_ours = _timed(ours, st.mems, st.tls, T0)
         e_ours = errors(T, st.T_true)
-        t, c = time.perf_counter(), time.process_time()
-        T_plain = plain_icp(st.mems, st.tls, T0)
-        t_plain, c_plain = time.perf_counter() - t, time.process_time() - c
-        e_plain = errors(T_plain, st.T_true)
-        rows.append((st, a, e_ours, t_ours, e_plain, t_plain, c_ours, c_plain))
+        peers = {}
+        for label, fn in PEERS.items():
+            T_peer, t_peer, c_peer = _timed(fn, st.mems, st.tls, T0)
+            peers[label] = (errors(T_peer, st.T_true), t_peer, c_peer)
+        rows.append((st, a, e_ours, t_ours, c_ours, peers))
         ok = a.accepted and e_ours[0] < TOL_DEG and e_ours[1] < TOL_M
+        q = a.quality
+        inside = e_ours[0] <= q.bound95_rotation_deg and e_ours[1] <= q.bound95_translation_m
+        text = " | ".join(f"{k} {e[0]:.4f} deg {e[1] * 1000:.1f} mm ({t:.1f} s)"
+                          for k, (e, t, _) in peers.items())  # fmt: skip
         print(f"  {st.name}: ours {e_ours[0]:.4f} deg {e_ours[1] * 1000:.2f} mm "
-              f"{'ok' if ok else 'FAIL ' + a.reason[:60]} ({t_ours:.1f} s, {a.method}) | plain "
-              f"{e_plain[0]:.4f} deg {e_plain[1] * 1000:.1f} mm ({t_plain:.1f} s)", flush=True)  # fmt: skip
+              f"{'ok' if ok else 'FAIL ' + a.reason[:60]} (bound {q.bound95_rotation_deg:.4f} deg "
+              f"{q.bound95_translation_m * 1000:.1f} mm, {'inside' if inside else 'OUTSIDE'}; "
+              f"{t_ours:.1f} s, {c_ours:.1f} s CPU, {a.method}) | {text}", flush=True)  # fmt: skip
     return rows
 
 
 def counts(rows):
+    """(ours within tolerance and accepted, {peer: (within tolerance, within the loose one)})."""
     ours_ok = sum(a.accepted and e[0] < TOL_DEG and e[1] < TOL_M for _, a, e, *_ in rows)
-    plain_ok = sum(r[4][0] < TOL_DEG and r[4][1] < TOL_M for r in rows)
-    plain_loose = sum(r[4][0] < LOOSE_DEG and r[4][1] < LOOSE_M for r in rows)
-    return ours_ok, plain_ok, plain_loose
+    peers = {
+        k: (
+            sum(r[5][k][0][0] < TOL_DEG and r[5][k][0][1] < TOL_M for r in rows),
+            sum(r[5][k][0][0] < LOOSE_DEG and r[5][k][0][1] < LOOSE_M for r in rows),
+        )
+        for k in PEERS
+    }
+    return ours_ok, peers
+
+
+def bound_figures(rows):
+    """Of the accepted stations: (n, inside the bound, median bound / median error: rotation,
+    translation)."""
+    acc = [(e, r[1].quality) for r in rows for e in [r[2]] if r[1].accepted]
+    if not acc:
+        return 0, 0, float("nan"), float("nan")
+    inside = sum(e[0] <= q.bound95_rotation_deg and e[1] <= q.bound95_translation_m
+                 for e, q in acc)  # fmt: skip
+    rot = np.median([q.bound95_rotation_deg for _, q in acc]) / np.median([e[0] for e, _ in acc])
+    tr = np.median([q.bound95_translation_m for _, q in acc]) / np.median([e[1] for e, _ in acc])
+    return len(acc), inside, float(rot), float(tr)
 
 
 def big_scan(station: Station, n: int, rng) -> np.ndarray:
@@ -196,10 +246,14 @@ def time_big(station: Station, n: int, out: Path):
     return len(scan), t_read, t_ours, cpu_ours, t_plain, cpu_plain, e, a
 
 
+def _median(rows, key):
+    return float(np.median([key(r) for r in rows]))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104])
-    parser.add_argument("--preset", choices=["demo", "full"], default="full")
+    parser.add_argument("--preset", choices=["tiny", "demo", "full"], default="full")
     parser.add_argument("--starts", type=int, default=20)
     parser.add_argument("--global-starts", type=int, default=4)
     parser.add_argument("--big-points", type=int, default=10_000_000)
@@ -213,50 +267,60 @@ def main() -> None:
     print(f"{len(stations)} stations, seeds {args.seeds}, preset {args.preset}")
 
     print("1-2. from rig.yaml's guess (0.5 m / 2 deg):")
-    guess = run_both([(st, st.T_init) for st in stations])
+    guess = run_all([(st, st.T_init) for st in stations])
     print(f"3. from 2 m / 10 deg, {args.starts} starts:")
-    wide = run_both(starts(stations, args.starts, 2.0, 10.0, seed=1))
+    wide = run_all(starts(stations, args.starts, 2.0, 10.0, seed=1))
     print(f"4. global fallback from 10 m / 30 deg, {args.global_starts} starts:")
-    far = run_both(starts(stations, args.global_starts, 10.0, 30.0, seed=2))
+    far = run_all(starts(stations, args.global_starts, 10.0, 30.0, seed=2))
     big = None
     if args.big_points:
         print(f"5. a {args.big_points:,}-point scan:", flush=True)
         big = time_big(stations[0], args.big_points, args.out)
 
-    rot_o = np.array([r[2][0] for r in guess])
-    tr_o = np.array([r[2][1] for r in guess]) * 1000
-    rot_p = np.array([r[4][0] for r in guess])
-    tr_p = np.array([r[4][1] for r in guess]) * 1000
-    c_guess, c_wide, c_far = counts(guess), counts(wide), counts(far)
     print(f"load average during the run (1, 5, 15 min): {os.getloadavg()}")
-    t_o = np.median([r[3] for r in guess])
-    t_p = np.median([r[5] for r in guess])
-    line = "{:<46} {:>22} {:>22} {:>10}"
+    line = "{:<44} {:>22} {:>26} {:>26}"
     print()
-    print(line.format("", "ours (align)", "plain Open3D ICP", "plain/ours"))
-    print(line.format("rotation error, median / max (deg)", f"{np.median(rot_o):.4f} / {rot_o.max():.4f}",
-                      f"{np.median(rot_p):.4f} / {rot_p.max():.4f}", f"{np.median(rot_p) / np.median(rot_o):.0f}x"))  # fmt: skip
-    print(line.format("translation error, median / max (mm)", f"{np.median(tr_o):.2f} / {tr_o.max():.2f}",
-                      f"{np.median(tr_p):.1f} / {tr_p.max():.1f}", f"{np.median(tr_p) / np.median(tr_o):.0f}x"))  # fmt: skip
-    for label, (o, p, loose), total in (
-        ("converged from 0.5 m / 2 deg (rig.yaml)", c_guess, len(guess)),
-        ("converged from 2 m / 10 deg", c_wide, len(wide)),
-        ("converged from 10 m / 30 deg", c_far, len(far)),
-    ):
-        print(line.format(label, f"{o} / {total}", f"{p} / {total} ({loose} loose)", ""))
-    print(
-        line.format("time per station, median (s)", f"{t_o:.1f}", f"{t_p:.1f}", f"{t_p / t_o:.2f}")
-    )
-    c_o, c_p = np.median([r[6] for r in guess]), np.median([r[7] for r in guess])
-    print(
-        line.format("  (its CPU time, median (s))", f"{c_o:.1f}", f"{c_p:.1f}", f"{c_p / c_o:.2f}")
-    )
+    print(line.format("", "ours (align)", "plain Open3D ICP (x ours)", "small_gicp (x ours)"))
+
+    def err_row(label, j, scale, fmt):
+        o = np.array([r[2][j] for r in guess]) * scale
+        cells = []
+        for k in PEERS:
+            p_ = np.array([r[5][k][0][j] for r in guess]) * scale
+            cells.append(f"{fmt(np.median(p_))} / {fmt(p_.max())}")
+        print(line.format(label, f"{fmt(np.median(o))} / {fmt(o.max())}", *cells))
+
+    err_row("rotation error, median / max (deg)", 0, 1.0, lambda x: f"{x:.4f}")
+    err_row("translation error, median / max (mm)", 1, 1000.0, lambda x: f"{x:.2f}")
+    for label, rows in (("converged from 0.5 m / 2 deg (rig.yaml)", guess),
+                        ("converged from 2 m / 10 deg", wide),
+                        ("converged from 10 m / 30 deg", far)):  # fmt: skip
+        o, peers = counts(rows)
+        print(line.format(label, f"{o} / {len(rows)}",
+                          *[f"{p} / {len(rows)} ({loose} loose)" for p, loose in peers.values()]))  # fmt: skip
+    n, inside, r_rot, r_tr = bound_figures(guess + wide + far)
+    print(line.format("inside its 95 % bound (accepted)", f"{inside} / {n}", "-", "-"))
+    print(line.format("  median bound / median error (rot, tr)", f"{r_rot:.1f}, {r_tr:.1f}",
+                      "-", "-"))  # fmt: skip
+    for label, rows in (("time per station from the guess, median (s)", guess),
+                        ("time of the global fallback, median (s)", far)):  # fmt: skip
+        if not rows:
+            continue
+        t_o, c_o = _median(rows, lambda r: r[3]), _median(rows, lambda r: r[4])
+        cells, cpu = [], []
+        for k in PEERS:
+            t_p = _median(rows, lambda r, k=k: r[5][k][1])
+            c_p = _median(rows, lambda r, k=k: r[5][k][2])
+            cells.append(f"{t_p:.1f} ({t_p / t_o:.2f})")
+            cpu.append(f"{c_p:.1f} ({c_p / c_o:.2f})")
+        print(line.format(label, f"{t_o:.1f}", *cells))
+        print(line.format("  (its CPU time, all threads (s))", f"{c_o:.1f}", *cpu))
     if big is not None:
         n, t_read, t_ours, cpu_ours, t_plain, cpu_plain, e_big, a_big = big
-        print(line.format(f"align a {n:,}-point scan (s)", f"{t_ours:.1f}", f"{t_plain:.1f}",
-                          f"{t_plain / t_ours:.2f}"))  # fmt: skip
-        print(line.format("  (its CPU time, all threads (s))", f"{cpu_ours:.1f}", f"{cpu_plain:.1f}",
-                          f"{cpu_plain / cpu_ours:.2f}"))  # fmt: skip
+        print(line.format(f"align a {n:,}-point scan (s)", f"{t_ours:.1f}",
+                          f"{t_plain:.1f} ({t_plain / t_ours:.2f})", ""))  # fmt: skip
+        print(line.format("  (its CPU time, all threads (s))", f"{cpu_ours:.1f}",
+                          f"{cpu_plain:.1f} ({cpu_plain / cpu_ours:.2f})", ""))  # fmt: skip
         print(line.format("  (its error: deg / mm; verdict)", f"{e_big[0]:.4f} / {e_big[1] * 1000:.2f}",
                           "accepted" if a_big.accepted else a_big.reason[:20], ""))  # fmt: skip
         print(line.format("read it from LAS (s)", f"{t_read:.1f}", "", ""))

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -172,6 +172,7 @@ def variant_spread(
         black = (cells.sum(axis=1) % 2) == 0
         for half in (np.flatnonzero(black), np.flatnonzero(~black)):
             variants.append(with_normals(target.select_by_index(half.tolist()), neighbours))
+
     moves = []
     for tgt in variants:
         if len(tgt.points) < 10:
@@ -304,7 +305,8 @@ def evaluate(
     scan: ScanRays,
     cfg: RegistrationConfig,
 ) -> Quality:
-    """Quality figures at a solution (see `Quality`), including the settle check."""
+    """Quality figures at a solution (see `Quality`), including the settle check; the error
+    bound is left infinite (`bounded` adds it to the attempt that is chosen)."""
     last = stages[-1]
     level = levels[last.voxel_m]
     tree = cKDTree(np.asarray(level.target.points))
@@ -314,18 +316,12 @@ def evaluate(
     p, q, n, _ = _correspondences(tree, level, T_tls_lidar, last.max_distance_m)
     residuals = np.sum((p - q) * n, axis=1)
     weights = _tukey_weights(residuals, last.kernel_k_m)
-    bound = float("inf"), float("inf")
     if weights.sum() < 6:
         cond, rmse = no_conditioning(), float("inf")
     else:
         R_lidar_tls = invert(T_tls_lidar)[:3, :3]
         cond = conditioning(p, n, residuals, weights, R_lidar_tls, cfg.quality.condition_length_m)
         rmse = float(np.sqrt(np.mean(residuals**2)))
-        bound = error_bound(
-            block_bootstrap(p, n, residuals, weights, t),
-            variant_spread(level, last, T_tls_lidar, cfg.normal_neighbours, scan.step_rad, t),
-            t,
-        )
     # the raw MEMS points, not the voxel-averaged ones: an average across a depth edge hangs
     # in the air between its surfaces, where the scanner saw through
     src = np.asarray(source_lidar)
@@ -351,8 +347,6 @@ def evaluate(
         n_source=n_source,
         n_target=len(level.target.points),
         residuals_m=residuals,
-        bound95_rotation_deg=bound[0],
-        bound95_translation_m=bound[1],
     )
 
 
@@ -433,6 +427,7 @@ class Attempt:
     quality: Quality
     reasons: tuple[str, ...]
     method: RegistrationMethod
+    levels: dict[float, Level] = field(default_factory=dict, repr=False)  # the fine levels
 
     def score(self) -> tuple[bool, float, float]:
         # accepted first, then the most of the MEMS points explained and the fewest
@@ -465,4 +460,27 @@ def attempt(
             f"left the initial error bound: moved {translation_error_m(T, bound.T0):.2f} m / "
             f"{rotation_angle_deg(T, bound.T0):.1f} deg from its start",
         )
-    return Attempt(T, quality, reasons, method)
+    return Attempt(T, quality, reasons, method, levels)
+
+
+def bounded(a: Attempt, scan: ScanRays, cfg: RegistrationConfig) -> Attempt:
+    """`a` with the 95 % error bound in its quality (`error_bound`): computed for the chosen
+    attempt only, as its variant reruns cost a few ICP runs."""
+    last = cfg.stages[-1]
+    level = a.levels.get(last.voxel_m)
+    if level is None:
+        return a
+    tree = cKDTree(np.asarray(level.target.points))
+    p, q, n, _ = _correspondences(tree, level, a.T_tls_lidar, last.max_distance_m)
+    residuals = np.sum((p - q) * n, axis=1)
+    weights = _tukey_weights(residuals, last.kernel_k_m)
+    if weights.sum() < 6:
+        return a
+    t = cfg.quality
+    rot, trans = error_bound(
+        block_bootstrap(p, n, residuals, weights, t),
+        variant_spread(level, last, a.T_tls_lidar, cfg.normal_neighbours, scan.step_rad, t),
+        t,
+    )
+    quality = replace(a.quality, bound95_rotation_deg=rot, bound95_translation_m=trans)
+    return replace(a, quality=quality)

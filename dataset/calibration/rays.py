@@ -101,9 +101,10 @@ class ScanRays:
     @classmethod
     def of(cls, points: np.ndarray) -> ScanRays:
         pts = np.asarray(points, np.float64)
-        u, r = _directions(pts)
-        keep = r > 0
-        u, r = u[keep].astype(np.float32), r[keep].astype(np.float32)
+        p32 = pts.astype(np.float32)  # a direction needs no more, and a 10 M-point scan is big
+        r = np.sqrt(np.einsum("ij,ij->i", p32, p32))
+        keep = np.flatnonzero(r > 0)
+        u, r = p32[keep] / r[keep, None], r[keep]
         return cls(pts, u, r, angular_step(u))
 
 

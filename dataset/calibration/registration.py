@@ -5,8 +5,8 @@ Steps (`align`):
   0. the MEMS scene's own conditioning (its normals alone): a flat wall is rejected before any
      ICP, whose point-to-plane steps are unconstrained (and diverge) along its free directions;
   1. crop the TLS to the region the MEMS points can reach from the initial guess;
-  2. coarse-to-fine point-to-plane ICP from a grid of rotations around the guess
-     (`dataset.calibration.icp`);
+  2. coarse-to-fine point-to-plane ICP from the guess, and where that is rejected from a grid
+     of rotations around it (`dataset.calibration.icp`);
   3. quality: what the scan's rays say about the aligned points, inlier RMSE against both
      sensors' noise, conditioning, settling, and the verdict on them
      (`dataset.calibration.quality`);
@@ -32,6 +32,7 @@ from dataset.calibration.quality import (
     Attempt,
     Quality,
     attempt,
+    bounded,
     no_quality,
     scene_conditioning,
 )
@@ -114,15 +115,20 @@ def _align(
     if T0 is not None and cfg.fallback != "always":
         broad = crop_around(source, target, T0, cfg.initial_error_m, cfg.initial_error_deg, cfg)
         if len(broad) >= cfg.min_points:
-            bound = Bound(
-                T0, cfg.initial_error_m, cfg.initial_error_deg, cfg.bound_factor, cfg.rotation_grid
-            )
-            with contextlib.suppress(AlignmentError):
-                levels = coarse_levels(pyramid, broad, cfg)
-                attempts.append(
-                    attempt(pyramid, source, levels, broad, bound, scan, cfg, "initial")
+            # the guess alone first (most guesses are good enough); the grid of rotations
+            # around it only when that is rejected
+            levels = coarse_levels(pyramid, broad, cfg)
+            for grid in dict.fromkeys((1, cfg.rotation_grid)):
+                bound = Bound(
+                    T0, cfg.initial_error_m, cfg.initial_error_deg, cfg.bound_factor, grid
                 )
-    if cfg.fallback != "never" and not (attempts and not attempts[0].reasons):
+                with contextlib.suppress(AlignmentError):
+                    attempts.append(
+                        attempt(pyramid, source, levels, broad, bound, scan, cfg, "initial")
+                    )
+                if attempts and not attempts[-1].reasons:
+                    break
+    if cfg.fallback != "never" and not any(not a.reasons for a in attempts):
         attempts += global_attempts(pyramid, source, scan, T0, cfg)
     if not attempts:
         where = "around the initial guess" if T0 is not None else "anywhere"
@@ -131,6 +137,8 @@ def _align(
             f"no overlap: no pose matches the MEMS points to the TLS scan {where}",
         )
     best = max(attempts, key=Attempt.score)
+    if not best.reasons:
+        best = bounded(best, scan, cfg)
     return Alignment(
         T_lidar_tls=invert(best.T_tls_lidar),
         quality=best.quality,
@@ -146,7 +154,9 @@ def _valid(points: np.ndarray, what: str, min_points: int) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise AlignmentError(f"{what}: expected points (N, 3), got shape {points.shape}")
-    points = points[np.isfinite(points).all(axis=1)]
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        points = points[finite]
     if len(points) < min_points:
         raise AlignmentError(f"{what}: {len(points)} points, at least {min_points} are needed")
     return points

@@ -93,6 +93,9 @@ def test_a_rejected_station_carries_no_transform(capture, tmp_path):
     write_outputs(run)
     entry = calibration_file.load(copy).stations["ScanPos002"]
     assert entry.verdict == "rejected" and entry.T_lidar_tls is None and entry.reason
+    # nor a bound: there is no pose to bound
+    assert entry.quality.bound95_rotation_deg is None
+    assert entry.quality.bound95_translation_m is None
     assert "ScanPos002" not in calibration_file.load(copy).accepted_stations()
 
 

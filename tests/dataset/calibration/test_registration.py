@@ -37,8 +37,10 @@ def test_recovers_a_known_transform_from_the_preset_error(street):
     rot, trans = _errors(a, street)
     assert a.accepted, a.reason
     assert a.method == "initial" and a.reasons == ()
+    assert a.candidates == 1  # the guess alone was enough: no rotation grid
     assert rot < TOL_DEG and trans < TOL_M
     q = a.quality
+    assert rot <= q.bound95_rotation_deg and trans <= q.bound95_translation_m
     assert q.fitness > 0.8 and q.overlap > 0.7
     assert q.rays.consistency > 0.99 and q.rays.explained_fraction > 0.9
     # the residual is the noise the scene was made with (2 cm MEMS, 5 mm TLS), not more
