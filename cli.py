@@ -1249,8 +1249,9 @@ def _print_calibrate_summary(report: dict, paths) -> None:
 
     console = Console()
     table = Table(title=f"lead-calibrate {report['capture']}")
-    cols = ("station", "verdict", "method", "consistency", "explained", "RMSE mm", "condition",
-            "bound95 deg", "bound95 mm")  # fmt: skip
+    # narrow enough for 80 columns: the rest (explained, condition, ...) is in --json and
+    # calibration.yaml
+    cols = ("station", "verdict", "method", "cons.", "RMSE mm", "95% deg", "95% mm")
     for col in cols:
         table.add_column(
             col, justify="left" if col in ("station", "verdict", "method") else "right"
@@ -1258,8 +1259,7 @@ def _print_calibrate_summary(report: dict, paths) -> None:
     for s in report["stations"]:
         rmse = "-" if s["inlier_rmse_m"] is None else f"{s['inlier_rmse_m'] * 1000:.1f}"
         table.add_row(
-            s["name"], s["verdict"], s["method"], f"{s['consistency']:.3f}",
-            f"{s['explained']:.3f}", rmse, f"{s['condition']:.1e}",
+            s["name"], s["verdict"], s["method"], f"{s['consistency']:.3f}", rmse,
             "-" if s["bound95_deg"] is None else f"{s['bound95_deg']:.4f}",
             "-" if s["bound95_mm"] is None else f"{s['bound95_mm']:.1f}",
         )  # fmt: skip

@@ -63,6 +63,17 @@ def test_calibrates_the_simulated_capture(capture, capsys):
     assert len(list((capture / "qa").glob("*.png"))) == 4
 
 
+def test_the_verdict_table_fits_80_columns(capture, capsys):
+    assert calibrate_main([str(capture), "--station", "ScanPos001", "--no-refine-extrinsic"]) == 0
+    out = capsys.readouterr().out
+    assert max(len(line) for line in out.splitlines() if "│" in line) <= 80
+    row = next(line for line in out.splitlines() if "ScanPos001" in line and "│" in line)
+    # the whole verdict and both bounds, none cut short
+    cells = [c.strip() for c in row.split("│")[1:-1]]
+    assert cells[:3] == ["ScanPos001", "accepted", "initial"]
+    assert float(cells[5]) > 0 and float(cells[6]) > 0
+
+
 def test_dump_config_round_trips_through_config(capture, tmp_path, capsys):
     assert calibrate_main(["--dump-config"]) == 0
     text = capsys.readouterr().out
