@@ -117,6 +117,10 @@ class GlobalConfig(BaseModel):
     # accepted candidates farther apart than this make the station ambiguous
     agree_m: float = Field(default=0.05, gt=0)
     agree_deg: float = Field(default=0.1, gt=0)
+    # a candidate whose coarse stages end this close to a pose already refined is not refined
+    # again: the fine stages would take it to the same pose
+    same_basin_m: float = Field(default=0.25, ge=0)
+    same_basin_deg: float = Field(default=0.5, ge=0)
 
 
 class QualityThresholds(BaseModel):

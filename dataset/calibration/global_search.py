@@ -18,7 +18,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dataset.calibration.config import GlobalConfig, RegistrationConfig
-from dataset.calibration.icp import Bound, Pyramid, coarse_levels, crop_around, point_cloud
+from dataset.calibration.icp import (
+    Bound,
+    Pyramid,
+    coarse_levels,
+    coarse_pose,
+    crop_around,
+    point_cloud,
+)
 from dataset.calibration.quality import Attempt, attempt
 from dataset.calibration.rays import ScanRays
 from dataset.errors import AlignmentError
@@ -99,14 +106,24 @@ def global_attempts(
         if guess is None or guess.holds(T):
             error_m, error_deg = g.candidate_error_m, g.candidate_error_deg
             starts.append(Bound(T, error_m, error_deg, cfg.bound_factor, g.rotation_grid))
-    attempts = []
+    attempts: list[Attempt] = []
     for bound in starts:
         with contextlib.suppress(AlignmentError):
-            a = attempt(pyramid, source, levels, target, bound, scan, cfg, "global")
+            T_coarse = coarse_pose(levels, bound, cfg)
+            if any(_same_basin(T_coarse, a.T_tls_lidar, g) for a in attempts):
+                continue  # it would converge where that one did, and cannot disagree with it
+            a = attempt(pyramid, source, levels, target, bound, scan, cfg, "global", T_coarse)
             if guess is not None and not guess.holds(a.T_tls_lidar):
                 a = replace(a, reasons=(*a.reasons, "left the initial error bound"))
             attempts.append(a)
     return _unambiguous(attempts, g)
+
+
+def _same_basin(T_coarse: np.ndarray, T_refined: np.ndarray, g: GlobalConfig) -> bool:
+    return bool(
+        translation_error_m(T_coarse, T_refined) <= g.same_basin_m
+        and rotation_angle_deg(T_coarse, T_refined) <= g.same_basin_deg
+    )
 
 
 def _unambiguous(attempts: list[Attempt], g: GlobalConfig) -> list[Attempt]:

@@ -255,18 +255,28 @@ def _coarse(
     return _run_stages(broad_levels, rest, start)
 
 
+def coarse_pose(
+    broad_levels: dict[float, Level], bound: Bound, cfg: RegistrationConfig
+) -> np.ndarray:
+    """The coarse stages from bound.T0 (`T_tls_lidar`) on the broad crop (from a grid of
+    rotations): where the fine stages start."""
+    coarse, _ = split_stages(cfg)
+    return _coarse(broad_levels, coarse, bound, cfg)
+
+
 def coarse_to_fine(
     source: Pyramid,
     broad_levels: dict[float, Level],
     broad: np.ndarray,
     bound: Bound,
     cfg: RegistrationConfig,
+    T_coarse: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict[float, Level]]:
     """All ICP stages from bound.T0 (`T_tls_lidar`): the coarse ones on the broad crop (from a
-    grid of rotations), the fine ones on the TLS near the coarse-aligned MEMS points.
-    Returns (T_tls_lidar, the fine levels)."""
-    coarse, fine = split_stages(cfg)
-    T = _coarse(broad_levels, coarse, bound, cfg)
+    grid of rotations; skipped when their result `T_coarse` is given), the fine ones on the
+    TLS near the coarse-aligned MEMS points. Returns (T_tls_lidar, the fine levels)."""
+    _, fine = split_stages(cfg)
+    T = coarse_pose(broad_levels, bound, cfg) if T_coarse is None else T_coarse
     if not fine:
         return T, broad_levels
     radius = cfg.tight_crop_factor * fine[0].max_distance_m

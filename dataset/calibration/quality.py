@@ -449,10 +449,12 @@ def attempt(
     scan: ScanRays,
     cfg: RegistrationConfig,
     method: RegistrationMethod,
+    T_coarse: np.ndarray | None = None,
 ) -> Attempt:
-    """One start (`bound.T0`) refined by the coarse-to-fine ICP and judged against the whole
-    `scan` (its rays reach beyond any crop)."""
-    T, levels = coarse_to_fine(source, broad_levels, broad, bound, cfg)
+    """One start (`bound.T0`) refined by the coarse-to-fine ICP (from `T_coarse` when its
+    coarse stages have run already) and judged against the whole `scan` (its rays reach
+    beyond any crop)."""
+    T, levels = coarse_to_fine(source, broad_levels, broad, bound, cfg, T_coarse)
     quality = evaluate(levels, cfg.stages, T, source_pts, scan, cfg)
     reasons = verdict(quality, cfg.quality)
     if not bound.holds(T):
