@@ -18,8 +18,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dataset.calibration.config import GlobalConfig, RegistrationConfig
-from dataset.calibration.icp import Bound, Pyramid, coarse_levels, crop_around, point_cloud
+from dataset.calibration.icp import (
+    Bound,
+    Pyramid,
+    coarse_levels,
+    coarse_pose,
+    crop_around,
+    point_cloud,
+)
 from dataset.calibration.quality import Attempt, attempt
+from dataset.calibration.rays import ScanRays
 from dataset.errors import AlignmentError
 from rig.geometry import rotation_angle_deg, translation_error_m
 
@@ -74,7 +82,7 @@ def _features(points: np.ndarray, voxel: float, cfg: GlobalConfig) -> tuple[Poin
 def global_attempts(
     pyramid: Pyramid,
     source: np.ndarray,
-    target: np.ndarray,
+    scan: ScanRays,
     T0: np.ndarray | None,
     cfg: RegistrationConfig,
 ) -> list[Attempt]:
@@ -83,6 +91,7 @@ def global_attempts(
     search is confined to its stated error (`GlobalConfig.initial_error_*`): in a street that
     repeats itself, a far-away stretch can fit as well as the right one."""
     g = cfg.global_
+    target = scan.points
     guess = None
     if T0 is not None:
         guess = Bound(T0, g.initial_error_m, g.initial_error_deg, cfg.bound_factor, 1)
@@ -97,14 +106,24 @@ def global_attempts(
         if guess is None or guess.holds(T):
             error_m, error_deg = g.candidate_error_m, g.candidate_error_deg
             starts.append(Bound(T, error_m, error_deg, cfg.bound_factor, g.rotation_grid))
-    attempts = []
+    attempts: list[Attempt] = []
     for bound in starts:
         with contextlib.suppress(AlignmentError):
-            a = attempt(pyramid, source, levels, target, bound, cfg, "global")
+            T_coarse = coarse_pose(levels, bound, cfg)
+            if any(_same_basin(T_coarse, a.T_tls_lidar, g) for a in attempts):
+                continue  # it would converge where that one did, and cannot disagree with it
+            a = attempt(pyramid, source, levels, target, bound, scan, cfg, "global", T_coarse)
             if guess is not None and not guess.holds(a.T_tls_lidar):
                 a = replace(a, reasons=(*a.reasons, "left the initial error bound"))
             attempts.append(a)
     return _unambiguous(attempts, g)
+
+
+def _same_basin(T_coarse: np.ndarray, T_refined: np.ndarray, g: GlobalConfig) -> bool:
+    return bool(
+        translation_error_m(T_coarse, T_refined) <= g.same_basin_m
+        and rotation_angle_deg(T_coarse, T_refined) <= g.same_basin_deg
+    )
 
 
 def _unambiguous(attempts: list[Attempt], g: GlobalConfig) -> list[Attempt]:
