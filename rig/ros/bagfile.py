@@ -104,9 +104,9 @@ def check_records(path: Path, fmt: str) -> None:
 
 
 class _CappedFile(io.BufferedReader):
-    """A file whose reads never ask for more than what is left: rosbags reads a record of its
-    stated length in one call, and a length from an index that points into the middle of other
-    data would otherwise allocate gigabytes before the read comes up short."""
+    """A file whose reads never ask for more than what is left: rosbags and mcap read a record
+    or a length-prefixed field of its stated length in one call, and a length from corrupt data
+    would otherwise allocate gigabytes before the read comes up short."""
 
     def __init__(self, path: Path) -> None:
         super().__init__(io.FileIO(path, "rb"))
@@ -246,7 +246,8 @@ class BagFile:
     def _open_mcap(self) -> None:
         from mcap.reader import SeekingReader
 
-        self._file = open(self.path, "rb")  # noqa: SIM115 (kept open for the bag's life)
+        # kept open for the bag's life; capped: a string length inside a record is read as is
+        self._file = _CappedFile(self.path)
         # no record may be longer than the file: a lying length fails before it allocates
         reader = SeekingReader(self._file, record_size_limit=self.path.stat().st_size)
         self._handle = reader

@@ -152,3 +152,15 @@ def test_fuzz_ros1_bag(tmp_path_factory, ros1_seed, data):
 @given(data=__import__("hypothesis").strategies.data())
 def test_fuzz_mcap(tmp_path_factory, mcap_seed, data):
     _read_bag(written(tmp_path_factory, "fuzz.mcap", data.draw(mutated(mcap_seed))))
+
+
+def test_a_field_length_inside_an_mcap_record_allocates_nothing(tmp_path_factory, mcap_seed):
+    """The header record's opcode turned into a schema's (a fuzz case): its profile string's
+    bytes become a 1.87 GB name length, which the reader must not allocate before failing."""
+    data = bytearray(mcap_seed)
+    assert data[8] == 0x01  # the header record, right after the magic
+    data[8] = 0x03
+    path = written(tmp_path_factory, "schema-header.mcap", bytes(data))
+    _read_bag(path)
+    with pytest.raises(FormatError, match="unreadable bag"), open_recording(path) as rec:
+        summarize(rec)
