@@ -105,7 +105,7 @@ def _failure(err: Exception) -> tuple[int, str]:
         where = f": {err.filename}" if err.filename else ""
         return EXIT_BAD_INPUT, f"{err.strerror or err}{where}"
     if isinstance(err, MemoryError):
-        return EXIT_FAILED, f"out of memory ({err or 'no detail'})"
+        return EXIT_FAILED, f"out of memory ({str(err) or 'no detail'})"
     return EXIT_FAILED, f"unexpected {type(err).__name__}: {err} (--verbose shows the traceback)"
 
 

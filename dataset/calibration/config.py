@@ -8,7 +8,7 @@ the quality thresholds), how T_cam_lidar is refined (`RefineConfig`) and the QA 
 from __future__ import annotations
 
 import itertools
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -168,7 +168,9 @@ class QualityThresholds(BaseModel):
     # iterations from the solution) times bound_spread_factor
     bound_block_m: float = Field(default=4.0, gt=0)
     bound_replicates: int = Field(default=400, ge=20)
-    bound_normal_neighbours: tuple[int, ...] = (8, 40)
+    bound_normal_neighbours: tuple[Annotated[int, Field(ge=3)], ...] = Field(
+        default=(8, 40), min_length=1
+    )
     bound_iterations: int = Field(default=20, ge=1)
     bound_spread_factor: float = Field(default=2.8, gt=0)
 

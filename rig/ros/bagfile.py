@@ -14,6 +14,7 @@ elsewhere, a bad compression block) comes out as one FormatError naming the file
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import os
 from collections.abc import Iterator
@@ -141,6 +142,12 @@ def _rosbag2_folder(path: Path) -> Any:
     return folder
 
 
+def _machine_failure(err: BaseException) -> bool:
+    """The machine failed the read (out of memory, an OS error with its errno: EIO, EMFILE,
+    ...), as opposed to the libraries' complaints about corrupt content."""
+    return isinstance(err, MemoryError) or (isinstance(err, OSError) and err.errno is not None)
+
+
 def _fail(path: Path, err: BaseException) -> FormatError:
     text = " ".join(str(err).split()) or "no detail"
     return FormatError(f"{path.name}: unreadable bag ({type(err).__name__}: {text})")
@@ -168,6 +175,8 @@ class BagFile:
             raise
         except Exception as err:  # the container libraries raise many kinds on corrupt input
             self.close()
+            if _machine_failure(err):
+                raise
             raise _fail(path, err) from None
 
     # opening
@@ -283,7 +292,7 @@ class BagFile:
                     f"{sorted({old.msgtype, topic.msgtype})}"
                 )
             if old is not None:
-                topic = Topic(topic.name, topic.msgtype, old.count + topic.count, enc, text)
+                topic = dataclasses.replace(topic, count=old.count + topic.count)
             self.topics[channel.topic] = topic
         if summary.statistics and summary.statistics.message_count:
             self.start_ns = int(summary.statistics.message_start_time)
@@ -348,6 +357,8 @@ class BagFile:
         except LeadError:
             raise
         except Exception as err:
+            if _machine_failure(err):
+                raise
             raise _fail(self.path, err) from None
 
     def _rosbags_messages(

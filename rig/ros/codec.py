@@ -50,6 +50,7 @@ _PRIMITIVES: dict[str, tuple[str, str, int]] = {
 }
 CDR_HEADER = 4
 MAX_ALIGN = 8
+MAX_FIXED_ARRAY = 1 << 16  # elements; ROS's own fixed arrays hold at most 36 (covariances)
 
 
 # --- the compiled type tree ---------------------------------------------------------------------
@@ -98,6 +99,11 @@ def _compile(store, node: int, desc: Any, seen: tuple[str, ...]) -> Any:
     if node in (_ARRAY, _SEQUENCE):
         (enode, edesc), length = desc
         elem = _compile(store, enode, edesc, seen)
+        if node == _ARRAY and not 0 < int(length) <= MAX_FIXED_ARRAY:
+            # a fixed array is planned as one struct of all its elements, before any message
+            raise FormatError(
+                f"a fixed array of {length} elements (at most {MAX_FIXED_ARRAY:,} are read)"
+            )
         return Array(elem, int(length)) if node == _ARRAY else Seq(elem)
     raise FormatError(f"unknown field node type {node!r}")
 
@@ -437,7 +443,12 @@ class Codec:
         """The message bytes of `value` (nested dicts as `decode` gives; a struct sequence may be
         any numpy record array with the element's field names)."""
         w = _Writer(self.cdr)
-        self._put_msg(self.root, value, w)
+        try:
+            self._put_msg(self.root, value, w)
+        except struct.error as err:  # a value beyond its field's type (a stamp past 2038, ...)
+            raise FormatError(
+                f"{self.root.msgtype}: a value does not fit its field ({err})"
+            ) from None
         return bytes(w.out)
 
     def _put_msg(self, node: Msg, value: dict[str, Any], w: _Writer) -> None:

@@ -98,6 +98,8 @@ def return_index(t: np.ndarray) -> np.ndarray:
 def custom_points(value: dict[str, Any]) -> PointMessage:
     """A CustomMsg's points; FormatError when point_num disagrees with the points it holds."""
     pts = value["points"]
+    if not isinstance(pts, np.ndarray) or pts.dtype.names is None:
+        raise FormatError("CustomMsg points are not a sequence of plain CustomPoint records")
     if int(value["point_num"]) != len(pts):
         raise FormatError(
             f"CustomMsg says point_num {int(value['point_num'])}, holds {len(pts)} points"
@@ -109,7 +111,10 @@ def custom_points(value: dict[str, Any]) -> PointMessage:
     xyz = np.empty((len(pts), 3), np.float32)
     for i, c in enumerate("xyz"):
         xyz[:, i] = pts[c]
-    t = np.int64(value["timebase"]) + pts["offset_time"].astype(np.int64)
+    timebase = int(value["timebase"])
+    if not 0 <= timebase < _MAX_STAMP_NS:
+        raise FormatError(f"CustomMsg timebase {timebase} ns is beyond any clock (2^62 ns)")
+    t = np.int64(timebase) + pts["offset_time"].astype(np.int64)
     refl = pts["reflectivity"].astype(np.uint8)
     tag = pts["tag"].astype(np.uint8)
     return PointMessage(
@@ -122,6 +127,8 @@ def custom_points(value: dict[str, Any]) -> PointMessage:
 _FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 POINTFIELD_CODES = {v: k for k, v in _FIELD_TYPES.items()}
 _ABSOLUTE_NS = 1e15  # a `timestamp` above this is ns since the epoch, below it seconds
+_MAX_IMU = 1e6  # rad/s or g: far beyond any IMU, and inside float32
+_MAX_STAMP_NS = 1 << 62  # ns: year 2116; leaves int64 room for offsets added to a stamp
 
 
 def cloud_records(value: dict[str, Any]) -> np.ndarray:
@@ -165,6 +172,10 @@ def cloud_points(value: dict[str, Any]) -> PointMessage:
     """A PointCloud2's points (see the module docstring for the fields it reads)."""
     rec = cloud_records(value)
     names = rec.dtype.names or ()
+    scalars = ("x", "y", "z", "reflectivity", "intensity", "tag", "offset_time", "timestamp")
+    for name in scalars:
+        if name in names and rec[name].ndim != 1:
+            raise FormatError(f"PointCloud2 field {name!r} has count > 1 (one value a point)")
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise FormatError(f"PointCloud2 has no {', '.join(missing)} field (fields: {list(names)})")
@@ -187,6 +198,8 @@ def cloud_points(value: dict[str, Any]) -> PointMessage:
         if n and not np.isfinite(ts).all():
             raise FormatError("PointCloud2 `timestamp` field holds non-finite times")
         scale = 1.0 if n and float(np.abs(ts).max()) > _ABSOLUTE_NS else 1e9
+        if n and not (np.abs(ts * scale) < _MAX_STAMP_NS).all():
+            raise FormatError("PointCloud2 `timestamp` field holds times beyond any clock")
         t, how = np.rint(ts * scale).astype(np.int64), POINT_TIMES[2]
     else:
         t, how = np.full(n, t0, np.int64), POINT_TIMES[3]
@@ -274,7 +287,10 @@ def pointcloud2_msg(
 def imu_sample(value: dict[str, Any]) -> tuple[int, list[float], list[float]]:
     """(stamp ns, gyro rad/s, acc g) of a sensor_msgs/Imu."""
     w, a = value["angular_velocity"], value["linear_acceleration"]
-    return stamp_ns(value["header"]), [w["x"], w["y"], w["z"]], [a["x"], a["y"], a["z"]]
+    gyro, acc = [w["x"], w["y"], w["z"]], [a["x"], a["y"], a["z"]]
+    if not all(abs(v) < _MAX_IMU for v in gyro + acc):  # NaN fails too
+        raise FormatError(f"Imu values beyond any sensor: gyro {gyro}, acc {acc}")
+    return stamp_ns(value["header"]), gyro, acc
 
 
 def imu_batch(samples: list[tuple[int, list[float], list[float]]]) -> ImuSamples:

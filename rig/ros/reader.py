@@ -36,6 +36,16 @@ from rig.ros.messages import (
 DEFAULT_LIDAR_TOPIC = "/livox/lidar"  # livox_ros_driver's
 DEFAULT_IMU_TOPIC = "/livox/imu"
 _IMU_HOLD = 4096  # IMU samples held back at most while no point message comes
+# what a message's content can raise while it is decoded: that message's fault, never the run's
+_MALFORMED = (
+    FormatError,
+    KeyError,
+    TypeError,
+    ValueError,
+    OverflowError,
+    AttributeError,
+    IndexError,
+)
 
 
 class BagReader:
@@ -115,7 +125,7 @@ class BagReader:
                 if imu is not None and topic == self.imu.name:  # type: ignore[union-attr]
                     try:
                         held.append(imu_sample(imu.decode(raw)))
-                    except (FormatError, KeyError, TypeError) as err:
+                    except _MALFORMED as err:
                         self._bad_message(err, topic, index, log_ns, "malformed")
                     if len(held) >= _IMU_HOLD:
                         yield _batch(None, imu_batch(held), index)
@@ -123,7 +133,7 @@ class BagReader:
                     continue
                 try:
                     msg = points(lidar.decode(raw))
-                except (FormatError, KeyError, TypeError) as err:
+                except _MALFORMED as err:
                     reason = "point_num" if "point_num" in str(err) else "malformed"
                     self._bad_message(err, topic, index, log_ns, reason)
                     continue

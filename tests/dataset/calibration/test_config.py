@@ -49,3 +49,10 @@ def test_mi_config_is_checked():
     assert RefineConfig().gain_to_apply == 0.0
     assert RefineConfig(method="edges").gain_to_apply == 0.10
     assert RefineConfig(min_gain=0.2).gain_to_apply == 0.2
+
+
+@pytest.mark.parametrize("neighbours", [[0], [-5], [2, 40], []])
+def test_the_bound_needs_normals_from_three_neighbours_or_more(neighbours):
+    """Open3D's normal estimation crashes the process on fewer than three neighbours."""
+    with pytest.raises(CalibrationFileError, match="bound_normal_neighbours"):
+        config_from_dict({"registration": {"quality": {"bound_normal_neighbours": neighbours}}})

@@ -164,3 +164,118 @@ def test_a_field_length_inside_an_mcap_record_allocates_nothing(tmp_path_factory
     _read_bag(path)
     with pytest.raises(FormatError, match="unreadable bag"), open_recording(path) as rec:
         summarize(rec)
+
+
+_HEADER = {"stamp": {"sec": 1, "nanosec": 0}, "frame_id": "livox_frame"}
+
+
+def _cloud(fields, step, records=None, n=4):
+    data = np.zeros(step * n, np.uint8) if records is None else np.frombuffer(records, np.uint8)
+    return {"header": _HEADER, "height": 1, "width": n, "fields": fields, "is_bigendian": False,
+            "point_step": step, "row_step": step * n, "data": data, "is_dense": True}  # fmt: skip
+
+
+def _field(name, offset, datatype=7, count=1):
+    return {"name": name, "offset": offset, "datatype": datatype, "count": count}
+
+
+@pytest.mark.parametrize(
+    ("fields", "step", "match"),
+    [([_field("x", 0, 7, 2), _field("y", 8), _field("z", 12)], 16, "'x' has count > 1"),
+     ([_field("x", 0), _field("y", 4), _field("z", 8), _field("intensity", 12, 7, 2)], 20,
+      "'intensity' has count > 1"),
+     ([_field("x", 0), _field("y", 4), _field("z", 8), _field("offset_time", 12, 6, 2)], 20,
+      "'offset_time' has count > 1")],
+)  # fmt: skip
+def test_a_pointcloud2_field_of_several_values_is_refused(fields, step, match):
+    from rig.ros.messages import cloud_points
+
+    with pytest.raises(FormatError, match=match):
+        cloud_points(_cloud(fields, step))
+
+
+def test_times_beyond_any_clock_are_refused():
+    from rig.ros.messages import cloud_points, custom_points
+
+    rec = np.array([(1, 1, 1, 0, 1e30)] * 4, [("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                              ("pad", "<f4"), ("t", "<f8")])  # fmt: skip
+    fields = [_field("x", 0), _field("y", 4), _field("z", 8), _field("timestamp", 16, 8)]
+    with pytest.raises(FormatError, match="beyond any clock"):
+        cloud_points(_cloud(fields, 24, rec.tobytes()))
+    point = [("offset_time", "<u4"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+             ("reflectivity", "u1"), ("tag", "u1"), ("line", "u1")]  # fmt: skip
+    msg = {"header": _HEADER, "timebase": 2**63 + 5, "point_num": 1, "lidar_id": 0,
+           "points": np.zeros(1, point)}  # fmt: skip
+    with pytest.raises(FormatError, match="timebase"):
+        custom_points(msg)
+    msg["points"] = [{"offset_time": 0}]  # a CustomPoint with a string field decodes so
+    with pytest.raises(FormatError, match="plain CustomPoint records"):
+        custom_points(msg)
+
+
+def test_imu_values_beyond_any_sensor_are_a_malformed_message():
+    from rig.ros.messages import imu_sample
+
+    vec = {"x": 0.0, "y": 0.0, "z": 1.0}
+    value = {"header": _HEADER, "angular_velocity": vec, "linear_acceleration": dict(vec, x=1e300)}
+    with pytest.raises(FormatError, match="Imu values"):
+        imu_sample(value)
+    with pytest.raises(FormatError, match="Imu values"):
+        imu_sample(dict(value, linear_acceleration=dict(vec, x=float("nan"))))
+
+
+def test_a_huge_fixed_array_in_a_carried_definition_allocates_nothing():
+    from rig.ros.codec import codec
+    from rig.ros.definitions import parse_definition, type_store
+
+    name = "my_msgs/msg/Pad"
+    ts = type_store(parse_definition("uint8 a\nfloat64[30000000] pad\n", name), [name], False)
+    with bounded(), pytest.raises(FormatError, match="fixed array of 30000000 elements"):
+        codec(ts, name, "cdr").decode(b"\x00\x01\x00\x00\x05")
+
+
+def test_a_stamp_past_2038_is_a_format_error_when_written():
+    from rig.ros.codec import codec
+    from rig.ros.messages import header
+
+    ts = store(True)
+    value = {"header": header(2**31 * 10**9, "f", True, 0), "data": "x"}
+    with pytest.raises(FormatError, match="does not fit its field"):
+        codec(ts, "std_msgs/msg/Header", "ros1").encode(value["header"])
+
+
+def test_an_idl_topic_over_two_channels_stays_idl(tmp_path):
+    from mcap.writer import Writer
+
+    from rig.ros.bagfile import open_bag
+
+    idl = b"module std_msgs {\n  module msg {\n    struct String {\n      string data;\n    };\n  };\n};\n"
+    raw = b"\x00\x01\x00\x00" + (3).to_bytes(4, "little") + b"hi\x00"
+    path = tmp_path / "idl.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        schema = w.register_schema("std_msgs/msg/String", "ros2idl", idl)
+        for k in range(2):
+            channel = w.register_channel("/chat", "cdr", schema, metadata={"k": str(k)})
+            w.add_message(channel, 1 + k, raw, 1 + k)
+        w.finish()
+    with open_bag(path) as bag:
+        assert bag.topics["/chat"].idl and bag.topics["/chat"].count == 2
+        assert bag.codec("/chat").decode(raw) == {"data": "hi"}
+
+
+def test_an_io_error_while_reading_a_bag_is_a_failed_run(tmp_path, monkeypatch, capsys):
+    import errno
+
+    from rig.ros import bagfile
+
+    path = _bag(tmp_path)
+
+    def broken(self):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(bagfile.BagFile, "_open", broken)
+    assert cli.inspect_main([str(path)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Input/output error" in err[0]
