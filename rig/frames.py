@@ -363,6 +363,13 @@ class Frame(Protocol):
     def image(self) -> np.ndarray: ...
 
 
+def frame_index(i: int, n: int) -> int:
+    """Index `i` of `n` frames as 0..n-1 (negative counts from the end); IndexError outside."""
+    if not -n <= i < n:
+        raise IndexError(f"frame {i} out of range for {n} frames")
+    return i % n
+
+
 class Frames(Protocol):
     """A capture's camera frames in time order: a `FrameFolder` or `rig.ros.frames.BagFrames`.
     timestamps_ns: (F,) int64, camera clock."""
@@ -488,10 +495,7 @@ class FrameFolder:
 
     def frame(self, i: int) -> CameraFrame:
         """The i-th frame in time order (negative indices count from the end)."""
-        n = len(self)
-        if not -n <= i < n:
-            raise IndexError(f"frame {i} out of range for {n} frames")
-        i %= n
+        i = frame_index(i, len(self))
         return CameraFrame(
             int(self.timestamps_ns[i]), self._paths[i], self.bayer, self.raw_format, self.size
         )

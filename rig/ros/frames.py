@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from rig.errors import CameraError, FormatError
+from rig.frames import frame_index
 from rig.ros.bagfile import BagFile, open_bag
 from rig.ros.definitions import COMPRESSED_IMAGE, IMAGE_TYPES
 from rig.ros.messages import compressed_pixels, image_pixels, stamp_ns
@@ -122,10 +123,7 @@ class BagFrames:
 
     def frame(self, i: int) -> BagFrame:
         """The i-th frame in time order (negative indices count from the end)."""
-        n = len(self)
-        if not -n <= i < n:
-            raise IndexError(f"frame {i} out of range for {n} frames")
-        i %= n
+        i = frame_index(i, len(self))
         return BagFrame(int(self.timestamps_ns[i]), self.path, self.topic, int(self._logs[i]),
                         int(self._nths[i]), i, self.bayer)  # fmt: skip
 

@@ -33,6 +33,8 @@ FRAME_ID = "livox_frame"  # the Livox drivers' frame name
 
 # The per-point time a point message gave (the lead-inspect summary reports it).
 POINT_TIMES = ("timebase + offset_time", "offset_time", "timestamp", "header stamp")
+_MAX_STAMP_NS = 1 << 62  # ns: year 2116; leaves int64 room for offsets added to a stamp
+_MAX_IMU = 1e6  # rad/s or g: far beyond any IMU, and inside float32
 
 
 def stamp_ns(header: dict[str, Any]) -> int:
@@ -127,8 +129,6 @@ def custom_points(value: dict[str, Any]) -> PointMessage:
 _FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 POINTFIELD_CODES = {v: k for k, v in _FIELD_TYPES.items()}
 _ABSOLUTE_NS = 1e15  # a `timestamp` above this is ns since the epoch, below it seconds
-_MAX_IMU = 1e6  # rad/s or g: far beyond any IMU, and inside float32
-_MAX_STAMP_NS = 1 << 62  # ns: year 2116; leaves int64 room for offsets added to a stamp
 
 
 def cloud_records(value: dict[str, Any]) -> np.ndarray:
@@ -206,18 +206,23 @@ def cloud_points(value: dict[str, Any]) -> PointMessage:
     return PointMessage(t0, _points(xyz, refl, tag, t), 0, how)
 
 
+def _frame_offsets(points: LidarPoints, kind: str) -> tuple[int, np.ndarray]:
+    """(the first point's time ns, (N,) each point's ns after it); FormatError when a point is
+    before the first or beyond a u32 offset (4.29 s)."""
+    base = int(points.timestamp_ns[0]) if len(points) else 0
+    offset = points.timestamp_ns - base
+    if len(points) and (offset.min() < 0 or offset.max() > 0xFFFFFFFF):
+        raise FormatError(f"a {kind} holds points within 4.29 s after its first one, in time order")
+    return base, offset
+
+
 def custom_msg(
     points: LidarPoints, ros1: bool, seq: int = 0, lidar_id: int = 0, frame_id: str = FRAME_ID
 ) -> dict[str, Any]:
     """The CustomMsg of a frame of points (time order kept): timebase = the first point's time,
     header stamp = timebase, line 0."""
     n = len(points)
-    base = int(points.timestamp_ns[0]) if n else 0
-    offset = points.timestamp_ns - base
-    if n and (offset.min() < 0 or offset.max() > 0xFFFFFFFF):
-        raise FormatError(
-            "a CustomMsg holds points within 4.29 s after its first one, in time order"
-        )
+    base, offset = _frame_offsets(points, "CustomMsg")
     rec = np.zeros(n, [("offset_time", "<u4"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
                        ("reflectivity", "u1"), ("tag", "u1"), ("line", "u1")])  # fmt: skip
     rec["offset_time"] = offset
@@ -252,12 +257,7 @@ def pointcloud2_msg(
     """The PointCloud2 of a frame of points (1 x N, unordered): header stamp = the first point's
     time, `offset_time` per point, intensity = reflectivity."""
     n = len(points)
-    base = int(points.timestamp_ns[0]) if n else 0
-    offset = points.timestamp_ns - base
-    if n and (offset.min() < 0 or offset.max() > 0xFFFFFFFF):
-        raise FormatError(
-            "a PointCloud2 holds points within 4.29 s after its first one, in time order"
-        )
+    base, offset = _frame_offsets(points, "PointCloud2")
     rec = np.zeros(n, CLOUD_POINT)
     for i, c in enumerate("xyz"):
         rec[c] = points.xyz[:, i]

@@ -37,15 +37,7 @@ DEFAULT_LIDAR_TOPIC = "/livox/lidar"  # livox_ros_driver's
 DEFAULT_IMU_TOPIC = "/livox/imu"
 _IMU_HOLD = 4096  # IMU samples held back at most while no point message comes
 # what a message's content can raise while it is decoded: that message's fault, never the run's
-_MALFORMED = (
-    FormatError,
-    KeyError,
-    TypeError,
-    ValueError,
-    OverflowError,
-    AttributeError,
-    IndexError,
-)
+_MALFORMED = (FormatError, KeyError, TypeError, ValueError, OverflowError)
 
 
 class BagReader:
